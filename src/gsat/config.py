@@ -1,0 +1,293 @@
+"""Typed configuration with the paper's defaults, YAML load/dump (safe_load only) and `--set` overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is invalid (unknown key, wrong type, bad value)."""
+
+
+@dataclass
+class GridConfig:
+    """BEV grid centred on the sensor (DESIGN.md: 12 m x 12 m at 0.15 m = 80 x 80)."""
+
+    length_x: float = 12.0  # [m] extent along x, centred on the sensor
+    length_y: float = 12.0  # [m] extent along y
+    resolution: float = 0.15  # [m] cell size
+    z_min: float = -2.0  # [m] crop, levelled sensor frame
+    z_max: float = 2.0  # [m]
+
+
+@dataclass
+class SupervisionConfig:
+    """Velocity-tracking score tau (eqs. 2-3) and the trajectory window of each scan."""
+
+    eta: float = 20.0  # sigmoid sharpness [s^2/m^2]
+    v_th: float = 0.2  # midpoint of the sigmoid, on v_error [m^2/s^2]
+    window: int = 50  # n: number of future poses per scan
+    min_gap: float = 0.2  # [m] poses thinned to at least this spacing
+    near_range: float = 1.5  # [m] poses (and points) closer than this to the sensor are dropped
+    footprint_length: float = 1.2  # [m] along the heading
+    footprint_width: float = 1.0  # [m]
+    sample_period: float = 0.3  # [s] at most one training sample per this interval
+    require_motion: bool = True  # skip scans with zero commanded velocity (when commands exist)
+    drop_near_points: bool = False  # also drop LiDAR points within near_range (authors' choice)
+
+
+@dataclass
+class PillarConfig:
+    """Pillarization (eq. 4): at most M points per pillar, 7 features each."""
+
+    max_points: int = 32  # M
+    seed: int = 0  # seed of the random subset when a pillar holds more than M points
+
+
+@dataclass
+class ModelConfig:
+    """PointPillars-style network widths (paper Sec. III-B; authors' sizes)."""
+
+    pillar_channels: int = 16
+    backbone_channels: int = 16
+    feature_dim: int = 32  # q in R^32
+    encoder_hidden: int = 16
+    latent_dim: int = 8  # z in R^8
+    recon_hidden: int = 16
+    dropout: float = 0.2
+    empty_cells_unknown: bool = True  # maps mark cells without points unknown
+
+
+@dataclass
+class LossConfig:
+    """Joint objective (eqs. 10-13) and the Table I configurations."""
+
+    mode: str = "normal_anomalous"  # none | all_unlabeled | anomalous_only | normal_anomalous
+    lambda_anom: float = 1.0
+    lambda_recon: float = 1.0
+    lambda_reg: float = 20.0
+    zeta: float = 1e-6
+    include_empty: bool = False  # supervise cells without points as unlabeled (the paper does)
+
+
+@dataclass
+class HypersphereConfig:
+    """Positive hypersphere: centre every k epochs, radius EMA every epoch."""
+
+    center_every: int = 5  # k [epochs]
+    radius_momentum: float = 0.5  # epsilon
+
+
+@dataclass
+class AugmentConfig:
+    """Geometric augmentations of training samples (Sec. III-D, Table II)."""
+
+    flip: bool = True
+    flip_prob: float = 0.5
+    yaw: bool = True
+    yaw_max_deg: float = 90.0
+    pitch: bool = True
+    pitch_max_ground_slope_deg: float = 10.0  # only scans whose single ground segment is flatter
+    ransac_threshold: float = 0.1  # [m] inlier distance to the ground plane
+    ransac_iterations: int = 64
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation (paper Sec. IV-A: Adam, lr 5e-4, batch 12, 100 epochs)."""
+
+    optimizer: str = "adam"
+    lr: float = 5e-4
+    weight_decay: float = 0.0
+    batch_size: int = 12
+    epochs: int = 100
+    seed: int = 0
+    workers: int = 2
+    amp: bool = True  # used on CUDA only
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+
+
+@dataclass
+class EvaluationConfig:
+    """Paper protocol (Sec. V-A): 12 m x 12 m at 0.15 m, unknown cells excluded."""
+
+    length_x: float = 12.0
+    length_y: float = 12.0
+    resolution: float = 0.15
+    tau_threshold: float = 0.5  # for `--gt platform`
+
+
+@dataclass
+class DataConfig:
+    """Dataset options shared by readers."""
+
+    ontology: str = ""  # optional YAML overriding the normal/anomalous/ignored mapping
+    max_pose_gap: float = 0.5  # [s] scans across larger gaps between poses are skipped (bags)
+
+
+@dataclass
+class Config:
+    """The whole configuration; each section is a dataclass with the paper's defaults."""
+
+    grid: GridConfig = field(default_factory=GridConfig)
+    supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
+    pillars: PillarConfig = field(default_factory=PillarConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    hypersphere: HypersphereConfig = field(default_factory=HypersphereConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+
+
+LOSS_MODES = ("none", "all_unlabeled", "anomalous_only", "normal_anomalous")
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _coerce(value: Any, kind: Any, where: str) -> Any:
+    """Check `value` against the annotated type `kind`; ints are accepted for floats."""
+    origin = typing.get_origin(kind)
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for option in typing.get_args(kind):
+            try:
+                return _coerce(value, option, where)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(f"{where}: {value!r} matches none of {kind}")
+    if kind is type(None):
+        if value is None:
+            return None
+        raise ConfigError(f"{where}: expected null, got {value!r}")
+    if origin in (list, tuple):
+        (item,) = typing.get_args(kind)[:1] or (Any,)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
+        return [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+    if kind is Any:
+        return value
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true/false, got {type(value).__name__} {value!r}")
+    if kind is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
+    if kind is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected an integer, got {type(value).__name__} {value!r}")
+    if kind is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{where}: expected a string, got {type(value).__name__} {value!r}")
+    raise ConfigError(f"{where}: unsupported type {kind}")
+
+
+def merge_section(section: Any, values: dict, where: str) -> None:
+    """Set fields of a dataclass `section` from a mapping, checking keys and types."""
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where}: expected a mapping of keys, got {type(values).__name__}")
+    kinds = _field_types(type(section))
+    for key, value in values.items():
+        if key not in kinds:
+            raise ConfigError(f"{where}: unknown key '{key}' (known: {', '.join(sorted(kinds))})")
+        setattr(section, key, _coerce(value, kinds[key], f"{where}.{key}"))
+
+
+def _validate(cfg: Config) -> None:
+    if cfg.loss.mode not in LOSS_MODES:
+        raise ConfigError(f"loss.mode: '{cfg.loss.mode}' is not one of {', '.join(LOSS_MODES)}")
+    for name in ("length_x", "length_y", "resolution"):
+        for sec in ("grid", "evaluation"):
+            if getattr(getattr(cfg, sec), name) <= 0:
+                raise ConfigError(f"{sec}.{name}: must be positive")
+    if cfg.grid.z_min >= cfg.grid.z_max:
+        raise ConfigError("grid.z_min must be below grid.z_max")
+    if cfg.pillars.max_points < 1:
+        raise ConfigError("pillars.max_points: must be at least 1")
+    if cfg.train.batch_size < 1 or cfg.train.epochs < 0:
+        raise ConfigError("train.batch_size must be >= 1 and train.epochs >= 0")
+    if not 0.0 <= cfg.hypersphere.radius_momentum <= 1.0:
+        raise ConfigError("hypersphere.radius_momentum: must lie in [0, 1]")
+    if cfg.hypersphere.center_every < 1:
+        raise ConfigError("hypersphere.center_every: must be at least 1")
+
+
+def config_from_dict(values: dict | None, where: str = "config") -> Config:
+    """Build a Config from a nested mapping, rejecting unknown keys and wrong types."""
+    cfg = Config()
+    values = values or {}
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where}: the top level must be a mapping of sections")
+    sections = _field_types(Config)
+    for name, sub in values.items():
+        if name not in sections:
+            raise ConfigError(f"{where}: unknown section '{name}' (known: {', '.join(sections)})")
+        merge_section(getattr(cfg, name), sub or {}, f"{where}: {name}")
+    _validate(cfg)
+    return cfg
+
+
+def config_to_dict(cfg: Config) -> dict:
+    """Nested plain-dict form of a Config (for YAML and checkpoints)."""
+    return dataclasses.asdict(cfg)
+
+
+def dump_yaml(cfg: Config) -> str:
+    """The config as YAML text, sections in declaration order."""
+    return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
+
+
+def apply_overrides(cfg: Config, overrides: list[str] | None) -> Config:
+    """Apply `section.key=value` strings (values parsed as YAML scalars) and validate."""
+    sections = _field_types(Config)
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
+        path, raw = item.split("=", 1)
+        parts = path.strip().split(".")
+        if len(parts) != 2:
+            raise ConfigError(f"--set {item!r}: expected section.key=value (e.g. train.epochs=5)")
+        name, key = parts
+        if name not in sections:
+            raise ConfigError(f"--set {item!r}: unknown section '{name}' (known: {', '.join(sections)})")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {item!r}: cannot parse value: {exc}") from exc
+        merge_section(getattr(cfg, name), {key: value}, f"--set {name}")
+    _validate(cfg)
+    return cfg
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Defaults, then the YAML file (if any), then `--set` overrides."""
+    values: dict = {}
+    where = "config"
+    if path:
+        path = Path(path)
+        where = str(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read config file: {exc.strerror}") from exc
+        try:
+            values = yaml.safe_load(text) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: invalid YAML: {exc}") from exc
+    cfg = config_from_dict(values, where)
+    return apply_overrides(cfg, overrides)

@@ -1,0 +1,192 @@
+"""Self-supervision: tau from velocity tracking (eqs. 2-3), trajectory windows, footprints, grid G."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gsat.bev import Grid
+
+UNVISITED = -1.0
+
+
+# ----------------------------------------------------------------------------- tau
+
+
+def tau_from_velocity(cmd: np.ndarray, meas: np.ndarray, eta: float = 20.0, v_th: float = 0.2) -> np.ndarray:
+    """tau = sigmoid(-eta * (v_err - v_th)), v_err = 0.5 * |v_xy - v*_xy|^2, for (K, >=2) velocities [m/s]."""
+    cmd = np.atleast_2d(np.asarray(cmd, dtype=np.float64))
+    meas = np.atleast_2d(np.asarray(meas, dtype=np.float64))
+    v_err = 0.5 * ((meas[:, 0] - cmd[:, 0]) ** 2 + (meas[:, 1] - cmd[:, 1]) ** 2)  # [m^2/s^2]
+    return 1.0 / (1.0 + np.exp(eta * (v_err - v_th)))
+
+
+def sequence_tau(
+    cmd: np.ndarray | None, meas: np.ndarray | None, n: int, eta: float = 20.0, v_th: float = 0.2
+) -> np.ndarray:
+    """tau per pose (n,) of a sequence; 1 everywhere when commanded or measured velocities are missing."""
+    if cmd is None or meas is None:
+        return np.ones(n)
+    return tau_from_velocity(cmd, meas, eta, v_th)
+
+
+# ----------------------------------------------------------------------------- frames
+
+
+def yaw_of(pose: np.ndarray) -> np.ndarray:
+    """Heading [rad] of the x axis of pose(s) (..., 4, 4) projected on the world xy plane."""
+    return np.arctan2(pose[..., 1, 0], pose[..., 0, 0])
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    """3x3 rotation about z by `yaw` [rad]."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def levelling_rotation(pose: np.ndarray) -> np.ndarray:
+    """Rotation (3, 3) levelled <- sensor: removes roll and pitch, keeps the sensor's heading as x."""
+    return rot_z(yaw_of(pose)).T @ pose[:3, :3]
+
+
+def level_points(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Points (N, >=3) from the sensor frame into the levelled, sensor-centred frame (extra columns kept)."""
+    out = np.array(points, dtype=np.float32, copy=True)
+    rot = levelling_rotation(pose).astype(np.float32)
+    out[:, :3] = points[:, :3] @ rot.T
+    return out
+
+
+def poses_in_levelled_frame(poses: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Positions and headings (K, 4) [x, y, z m, heading rad] of poses (K, 4, 4) in ref's levelled frame."""
+    yaw_ref = yaw_of(ref)
+    delta = poses[:, :3, 3] - ref[:3, 3]  # (K, 3) world frame
+    xyz = delta @ rot_z(yaw_ref)  # = (Rz^T delta^T)^T
+    heading = np.angle(np.exp(1j * (yaw_of(poses) - yaw_ref)))
+    return np.concatenate([xyz, heading[:, None]], axis=1)
+
+
+# ----------------------------------------------------------------------------- windows
+
+
+def thin_by_distance(xy: np.ndarray, min_gap: float) -> np.ndarray:
+    """Indices of a path (K, 2) kept so that kept poses lie about `min_gap` [m] apart along the path."""
+    if len(xy) == 0 or min_gap <= 0:
+        return np.arange(len(xy))
+    step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    arclen = np.concatenate([[0.0], np.cumsum(step)])
+    bins = np.floor(arclen / min_gap).astype(np.int64)
+    first = np.flatnonzero(np.concatenate([[True], bins[1:] != bins[:-1]]))
+    return first
+
+
+def trajectory_window(
+    poses: np.ndarray, t: int, window: int = 50, min_gap: float = 0.2, near_range: float = 1.5
+) -> np.ndarray:
+    """Indices of the poses supervising scan t: the next `window` poses, thinned, near-range ones dropped."""
+    idx = np.arange(t, min(t + window + 1, len(poses)))
+    pos = poses[idx, :3, 3]
+    idx = idx[thin_by_distance(pos[:, :2], min_gap)]
+    dist = np.linalg.norm(poses[idx, :2, 3] - poses[t, :2, 3], axis=1)
+    return idx[dist >= near_range]
+
+
+# ----------------------------------------------------------------------------- rasterisation
+
+
+def footprint_mask(
+    traj: np.ndarray, grid: Grid, length: float = 1.2, width: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cells covered by a footprint at each pose of traj (K, >=4: x, y, z, heading).
+
+    Returns pose indices (C,) and linear cell indices (C,) of every (pose, cell) pair whose cell centre
+    lies inside the length x width [m] rectangle, plus the cell holding the pose itself.
+    """
+    k = len(traj)
+    if k == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    res = grid.resolution
+    reach = int(np.ceil(0.5 * np.hypot(length, width) / res)) + 1
+    off = np.arange(-reach, reach + 1)
+    oi, oj = np.meshgrid(off, off, indexing="ij")
+    oi, oj = oi.ravel(), oj.ravel()  # (S,) cell offsets around the pose's cell
+    pix = np.floor((traj[:, 0] - grid.x_min) / res).astype(np.int64)
+    piy = np.floor((traj[:, 1] - grid.y_min) / res).astype(np.int64)
+    ci = pix[:, None] + oi[None, :]  # (K, S)
+    cj = piy[:, None] + oj[None, :]
+    dx = grid.x_min + (ci + 0.5) * res - traj[:, 0:1]  # (K, S) [m]
+    dy = grid.y_min + (cj + 0.5) * res - traj[:, 1:2]
+    c, s = np.cos(traj[:, 3:4]), np.sin(traj[:, 3:4])
+    along = c * dx + s * dy
+    across = -s * dx + c * dy
+    inside = (np.abs(along) <= length / 2) & (np.abs(across) <= width / 2)
+    inside |= (oi == 0)[None, :] & (oj == 0)[None, :]
+    inside &= (ci >= 0) & (ci < grid.nx) & (cj >= 0) & (cj < grid.ny)
+    pose_idx = np.broadcast_to(np.arange(k)[:, None], inside.shape)[inside]
+    return pose_idx, (ci * grid.ny + cj)[inside]
+
+
+def supervision_grid(
+    traj: np.ndarray, tau: np.ndarray, grid: Grid, length: float = 1.2, width: float = 1.0
+) -> np.ndarray:
+    """Supervision grid G (nx, ny) float32: mean tau of the footprints covering a cell, -1 unvisited."""
+    pose_idx, cell = footprint_mask(traj, grid, length, width)
+    n = grid.nx * grid.ny
+    total = np.bincount(cell, weights=np.asarray(tau, np.float64)[pose_idx], minlength=n)
+    count = np.bincount(cell, minlength=n)
+    out = np.full(n, UNVISITED, dtype=np.float32)
+    hit = count > 0
+    out[hit] = (total[hit] / count[hit]).astype(np.float32)
+    return out.reshape(grid.nx, grid.ny)
+
+
+# ----------------------------------------------------------------------------- samples
+
+
+@dataclass
+class SupervisionParams:
+    """Plain arguments of the supervision step (see `SupervisionConfig`)."""
+
+    eta: float = 20.0
+    v_th: float = 0.2
+    window: int = 50
+    min_gap: float = 0.2
+    near_range: float = 1.5
+    footprint_length: float = 1.2
+    footprint_width: float = 1.0
+    sample_period: float = 0.3
+    require_motion: bool = True
+
+
+def supervision_params(cfg) -> SupervisionParams:
+    """Factory: plain supervision parameters from a `SupervisionConfig`."""
+    return SupervisionParams(
+        eta=cfg.eta, v_th=cfg.v_th, window=cfg.window, min_gap=cfg.min_gap, near_range=cfg.near_range,
+        footprint_length=cfg.footprint_length, footprint_width=cfg.footprint_width,
+        sample_period=cfg.sample_period, require_motion=cfg.require_motion,
+    )
+
+
+def select_sample_scans(
+    times: np.ndarray, cmd: np.ndarray | None, period: float = 0.3, require_motion: bool = True
+) -> np.ndarray:
+    """Indices of scans used as training samples: at least `period` [s] apart, moving when commands exist."""
+    moving = np.ones(len(times), dtype=bool)
+    if require_motion and cmd is not None:
+        moving = np.linalg.norm(np.nan_to_num(cmd[:, :2]), axis=1) > 1e-3
+    cand = np.flatnonzero(moving)
+    if period <= 0 or len(cand) == 0:
+        return cand
+    bins = np.floor((times[cand] - times[cand[0]]) / period + 1e-9).astype(np.int64)
+    first = np.concatenate([[True], bins[1:] != bins[:-1]])
+    return cand[first]
+
+
+def scan_trajectory(
+    poses: np.ndarray, tau: np.ndarray, t: int, params: SupervisionParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """Supervising trajectory of scan t in its levelled frame: traj (K, 4) float32 and tau (K,) float32."""
+    idx = trajectory_window(poses, t, params.window, params.min_gap, params.near_range)
+    traj = poses_in_levelled_frame(poses[idx], poses[t]).astype(np.float32)
+    return traj, np.asarray(tau[idx], dtype=np.float32)
