@@ -1,0 +1,275 @@
+"""The `gsat` command line: one argparse app; each command body is a call into the library."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from gsat import __version__
+
+log = logging.getLogger("gsat")
+
+EXAMPLES = """\
+examples:
+  gsat demo --out demo-out                          # the whole pipeline on built-in data
+  gsat config dump > my.yaml                        # every setting with the paper's defaults
+  gsat inspect scan.bin --labels scan.label --png bev.png --json stats.json
+  gsat simulate --preset trail --platform wheeled --seed 1 --frames 300 --sequence 00 --out sim/
+  gsat convert run1.bag --out data/ --cloud-topic /ouster/points --odom-topic /odom --cmd-topic /cmd_vel
+  gsat prepare data/ --seqs 00,03 --out cache/
+every command takes --config FILE and --set section.key=value (e.g. --set train.epochs=5).
+"""
+
+
+class CommandError(RuntimeError):
+    """A command-line usage problem found after parsing (message shown to the user)."""
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _config(args):
+    from gsat.config import load_config
+
+    return load_config(getattr(args, "config", None), getattr(args, "set", None))
+
+
+def _seqs(text: str) -> list[str]:
+    return [s.strip() for s in text.split(",") if s.strip()]
+
+
+def _write_json(path: str | None, payload: dict) -> None:
+    if not path:
+        return
+    from gsat.data.kitti import atomic_write_text
+
+    atomic_write_text(Path(path), json.dumps(payload, indent=2, default=float) + "\n")
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="YAML config file (see `gsat config dump`)")
+    p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                   help="override one config value; repeatable")
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def cmd_config(args) -> int:
+    """Print the full configuration (defaults, then --config, then --set) as YAML."""
+    from gsat.config import dump_yaml
+
+    sys.stdout.write(dump_yaml(_config(args)))
+    return 0
+
+
+def cmd_inspect(args) -> int:
+    """Point and cell counts per class of one scan; optional npz / PNG / JSON outputs."""
+    import numpy as np
+
+    from gsat.bev import Grid
+    from gsat.data.frame import finite_returns
+    from gsat.data.kitti import atomic_write_bytes, read_labels, read_scan
+    from gsat.data.ontology import load_ontology
+    from gsat.inspection import inspect_points
+
+    cfg = _config(args)
+    raw = read_scan(Path(args.scan))
+    keep = finite_returns(raw)
+    semantic = None
+    if args.labels:
+        semantic = (read_labels(Path(args.labels), len(raw))[keep] & 0xFFFF).astype(np.uint16)
+    length = args.range if args.range is not None else cfg.grid.length_x
+    res = args.resolution if args.resolution is not None else cfg.grid.resolution
+    grid = Grid.centered(length, length if args.range is not None else cfg.grid.length_y, res)
+    report, label, count = inspect_points(np.asarray(raw[keep]), semantic, grid, load_ontology(cfg.data.ontology),
+                                          (cfg.grid.z_min, cfg.grid.z_max))
+    report = {"scan": str(args.scan), "returns": int(keep.sum()), **report}
+    print(json.dumps(report, indent=2))
+    if args.npz:
+        import io
+
+        buf = io.BytesIO()
+        np.savez_compressed(buf, label=label, count=count, x_min=grid.x_min, y_min=grid.y_min,
+                            resolution=grid.resolution)
+        atomic_write_bytes(Path(args.npz), buf.getvalue())
+    if args.png:
+        from gsat.viz.bev import save_bev_labels
+
+        save_bev_labels(label, grid, Path(args.png), title=f"{Path(args.scan).name}: BEV labels", count=count)
+    _write_json(args.json, report)
+    return 0
+
+
+def cmd_prepare(args) -> int:
+    """Turn folder sequences into cached training samples."""
+    from gsat.bev import Grid
+    from gsat.data.ontology import load_ontology
+    from gsat.data.prepare import prepare
+    from gsat.supervision import supervision_params
+
+    cfg = _config(args)
+    grid = Grid.centered(cfg.grid.length_x, cfg.grid.length_y, cfg.grid.resolution)
+    out = prepare(Path(args.data), _seqs(args.seqs), Path(args.out), grid, (cfg.grid.z_min, cfg.grid.z_max),
+                  supervision_params(cfg.supervision), load_ontology(cfg.data.ontology),
+                  cfg.supervision.drop_near_points, force=args.force)
+    for row in out:
+        state = "up to date" if row["skipped"] else "written"
+        print(f"{row['sequence']}: {row['samples']} samples ({state})")
+    _write_json(args.json, {"sequences": out})
+    return 0
+
+
+def cmd_convert(args) -> int:
+    """Convert ROS 1 / ROS 2 bags into the folder layout with the velocity sidecar."""
+    from gsat.data.rosbag import convert_bags
+
+    cfg = _config(args)
+    summary = convert_bags(
+        [Path(b) for b in args.bags], Path(args.out), cloud_topic=args.cloud_topic, odom_topic=args.odom_topic,
+        cmd_topic=args.cmd_topic, tf_parent=args.tf_parent, tf_child=args.tf_child,
+        max_pose_gap=cfg.data.max_pose_gap, sequence=args.sequence, layout=args.layout,
+    )
+    print(json.dumps(summary, indent=2, default=str))
+    _write_json(args.json, summary)
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    """Record a simulated sequence (scans, labels, poses, velocities) with ground truth."""
+    from gsat.sim import simulate
+
+    summary = simulate(
+        preset=args.preset, platform=args.platform, seed=args.seed, frames=args.frames,
+        sequence=args.sequence, out=Path(args.out), lidar=args.lidar, columns=args.columns,
+        route_seed=args.route_seed, bag=Path(args.bag) if args.bag else None,
+        png=Path(args.png) if args.png else None, overrides=args.set,
+    )
+    print(json.dumps(summary, indent=2, default=str))
+    _write_json(args.json, summary)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    """Run the demonstration pipeline on built-in data and say where its outputs are."""
+    from gsat.demo import run_demo
+
+    result = run_demo(Path(args.out), scan=Path(args.scan) if args.scan else None, config=_config(args))
+    print(f"demo outputs in {result['out']}")
+    for key, value in result.get("files", {}).items():
+        print(f"  {key}: {value}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser of every gsat command."""
+    parser = argparse.ArgumentParser(
+        prog="gsat", description="GSAT: self-supervised geometric traversability estimation.",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"gsat {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("config", help="show the configuration")
+    csub = p.add_subparsers(dest="action", metavar="ACTION")
+    d = csub.add_parser("dump", help="print the full default YAML (with --config/--set applied)")
+    _common(d)
+    d.set_defaults(func=cmd_config)
+
+    p = sub.add_parser("inspect", help="point/cell counts per class of one scan",
+                       epilog="example: gsat inspect 000104.bin --labels 000104.label --png bev.png")
+    p.add_argument("scan", help="KITTI/RELLIS .bin scan (float32 x, y, z, intensity)")
+    p.add_argument("--labels", help="SemanticKITTI .label file of the scan")
+    p.add_argument("--npz", help="write label (nx, ny) uint8 and count (nx, ny) int32 here")
+    p.add_argument("--png", help="write the BEV picture here")
+    p.add_argument("--json", help="write the statistics here")
+    p.add_argument("--range", type=float, help="grid side length [m] (default grid.length_x)")
+    p.add_argument("--resolution", type=float, help="cell size [m] (default grid.resolution)")
+    _common(p)
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("prepare", help="folder sequences -> cached training samples",
+                       epilog="example: gsat prepare /data/rellis --seqs 00,03 --out cache/")
+    p.add_argument("data", help="dataset root (SemanticKITTI `sequences/NN` or RELLIS-3D `000NN`)")
+    p.add_argument("--seqs", required=True, help="comma-separated sequence names")
+    p.add_argument("--out", required=True, help="cache folder")
+    p.add_argument("--force", action="store_true", help="rebuild even when up to date")
+    p.add_argument("--json", help="write a summary here")
+    _common(p)
+    p.set_defaults(func=cmd_prepare)
+
+    p = sub.add_parser("convert", help="ROS 1/2 bags -> folder layout with velocity sidecar",
+                       epilog="example: gsat convert run.bag --out data/ --cloud-topic /os_cloud_node/points "
+                              "--odom-topic /odom --cmd-topic /cmd_vel")
+    p.add_argument("bags", nargs="+", help=".bag files or ROS 2 bag folders")
+    p.add_argument("--out", required=True, help="dataset root to write into")
+    p.add_argument("--cloud-topic", required=True, help="sensor_msgs/PointCloud2 topic")
+    p.add_argument("--odom-topic", help="nav_msgs/Odometry topic (else use --tf-parent/--tf-child)")
+    p.add_argument("--cmd-topic", help="geometry_msgs/Twist or TwistStamped command topic")
+    p.add_argument("--tf-parent", help="world frame of a TF chain (e.g. map)")
+    p.add_argument("--tf-child", help="sensor frame of a TF chain (default: the cloud's frame_id)")
+    p.add_argument("--sequence", help="sequence folder name (default: the bag's name)")
+    p.add_argument("--layout", choices=["rellis", "kitti"], default="rellis")
+    p.add_argument("--json", help="write a summary here")
+    _common(p)
+    p.set_defaults(func=cmd_convert)
+
+    p = sub.add_parser("simulate", help="record a simulated off-road sequence with ground truth",
+                       epilog="example: gsat simulate --preset trail --platform legged --seed 1 --frames 200 "
+                              "--sequence 00 --out sim/ --png sim/world.png")
+    p.add_argument("--preset", choices=["trail", "park", "hill"], default="trail")
+    p.add_argument("--platform", choices=["wheeled", "legged"], default="wheeled")
+    p.add_argument("--seed", type=int, default=0, help="world seed")
+    p.add_argument("--frames", type=int, default=200)
+    p.add_argument("--sequence", default="00")
+    p.add_argument("--out", required=True)
+    p.add_argument("--lidar", choices=["os1-64", "os1-32"], default="os1-64")
+    p.add_argument("--columns", type=int, choices=[1024, 2048], default=1024)
+    p.add_argument("--route-seed", type=int, default=None, help="another route through the same world")
+    p.add_argument("--bag", help="also write the sequence as a bag (.bag = ROS 1, else ROS 2 mcap)")
+    p.add_argument("--png", help="draw the world from above with the driven path")
+    p.add_argument("--json", help="write a summary here")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                   help="override a world/platform parameter, e.g. terrain.hill_amplitude=3")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("demo", help="run the pipeline on built-in data (what `make demo` runs)")
+    p.add_argument("--out", default="demo-out", help="output folder")
+    p.add_argument("--scan", help="a .bin scan to inspect instead of the bundled RELLIS-3D fixture")
+    _common(p)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `gsat` console script."""
+    from gsat.config import ConfigError
+    from gsat.data.frame import DataError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(message)s")
+    if not hasattr(args, "func"):
+        if args.command == "config":
+            parser.parse_args(["config", "--help"])
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, DataError, CommandError, FileNotFoundError) as exc:
+        print(f"gsat {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""`gsat prepare`: samples from a synthetic drive, caching and skipping what is up to date."""
+
+import numpy as np
+
+from gsat.bev import Grid
+from gsat.data.frame import Frame
+from gsat.data.kitti import write_sequence
+from gsat.data.ontology import Ontology
+from gsat.data.prepare import prepare
+from gsat.data.samples import list_cached, load_sample, load_sample_arrays
+from gsat.supervision import SupervisionParams
+
+
+def _drive(tmp_path, n=30, pitch=0.0):
+    """A robot driving +x at 1 m/s over flat ground (class dirt) with a tree (class 4) at x=+4, y=3."""
+    rng = np.random.default_rng(0)
+    frames = []
+    for i in range(n):
+        x0 = 0.1 * i
+        ground = np.c_[rng.uniform(-8, 8, (3000, 2)), np.full(3000, -0.5)]
+        tree = np.c_[rng.normal([4.0 - x0, 3.0], 0.1, (200, 2)), rng.uniform(-0.5, 2.0, 200)]
+        pts = np.r_[ground, tree]
+        c, s = np.cos(pitch), np.sin(pitch)
+        rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        pts_sensor = pts @ rot  # sensor pitched by `pitch`: p_sensor = R^T p_level
+        labels = np.r_[np.full(3000, 1), np.full(200, 4)].astype(np.uint32)
+        pose = np.eye(4)
+        pose[:3, :3] = rot
+        pose[0, 3] = x0
+        frames.append(Frame(points=np.c_[pts_sensor, np.zeros(len(pts))].astype(np.float32), pose=pose,
+                            stamp=0.1 * i, labels=labels, cmd_vel=np.array([1.0, 0, 0]),
+                            meas_vel=np.array([0.9, 0, 0])))
+    write_sequence(tmp_path / "data" / "00", frames)
+    return tmp_path / "data"
+
+
+def test_prepare_writes_aligned_samples(tmp_path):
+    data = _drive(tmp_path, pitch=0.1)
+    grid = Grid.centered(12, 12, 0.15)
+    cache = tmp_path / "cache"
+    (row,) = prepare(data, ["00"], cache, grid, (-2, 2), SupervisionParams(), Ontology(), progress=False)
+    assert not row["skipped"] and row["samples"] == 10  # 3 s of driving, one sample per 0.3 s
+    files = list_cached(cache, ["00"])
+    sample = load_sample(files[0])
+    arr = load_sample_arrays(files[0])
+    # levelled: the ground is flat at z = -0.5 despite the pitched sensor
+    ground = sample.semantic == 1
+    np.testing.assert_allclose(sample.points[ground, 2], -0.5, atol=1e-4)
+    g = arr["supervision"]
+    tau = 1 / (1 + np.exp(20 * (0.5 * 0.01 - 0.2)))
+    assert np.allclose(g[g >= 0], tau, atol=1e-6)
+    ix, iy = np.nonzero(g >= 0)
+    cx, cy = grid.cell_centers()
+    assert cx[ix].min() >= 1.5 - 0.6 and np.abs(cy[iy]).max() <= 0.5  # ahead, beyond the near range
+    labels = arr["bev_labels"]
+    tx, ty, _ = grid.cell_index(np.array([[4.0, 3.0]]))
+    assert labels[tx[0], ty[0]] == 2 and (labels == 1).sum() > 1000
+
+
+def test_prepare_skips_up_to_date_and_rebuilds_on_change(tmp_path):
+    data = _drive(tmp_path)
+    grid = Grid.centered(12, 12, 0.15)
+    cache = tmp_path / "cache"
+    args = (data, ["00"], cache, grid, (-2, 2))
+    prepare(*args, SupervisionParams(), Ontology(), progress=False)
+    (row,) = prepare(*args, SupervisionParams(), Ontology(), progress=False)
+    assert row["skipped"]
+    (row,) = prepare(*args, SupervisionParams(window=10), Ontology(), progress=False)
+    assert not row["skipped"]
+    (row,) = prepare(*args, SupervisionParams(window=10), Ontology(), force=True, progress=False)
+    assert not row["skipped"]

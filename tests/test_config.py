@@ -1,0 +1,60 @@
+"""Config: paper defaults, YAML round trip, overrides and their validation."""
+
+import pytest
+import yaml
+
+from gsat.config import Config, ConfigError, apply_overrides, config_from_dict, dump_yaml, load_config
+
+
+def test_defaults_follow_the_paper():
+    cfg = Config()
+    assert (cfg.train.lr, cfg.train.batch_size, cfg.train.epochs) == (5e-4, 12, 100)
+    assert (cfg.loss.lambda_anom, cfg.loss.lambda_recon, cfg.loss.lambda_reg) == (1.0, 1.0, 20.0)
+    assert cfg.loss.zeta == 1e-6 and cfg.loss.mode == "normal_anomalous"
+    assert (cfg.hypersphere.center_every, cfg.hypersphere.radius_momentum) == (5, 0.5)
+    assert (cfg.grid.length_x, cfg.grid.resolution) == (12.0, 0.15)
+    assert cfg.pillars.max_points == 32 and cfg.supervision.window == 50
+    assert cfg.augment.yaw_max_deg == 90.0 and cfg.augment.flip_prob == 0.5
+
+
+def test_yaml_round_trip(tmp_path):
+    cfg = apply_overrides(Config(), ["train.epochs=7", "loss.mode=none", "grid.length_x=24"])
+    path = tmp_path / "c.yaml"
+    path.write_text(dump_yaml(cfg))
+    again = load_config(path)
+    assert again == cfg
+    assert yaml.safe_load(dump_yaml(cfg))["train"]["epochs"] == 7
+
+
+def test_int_accepted_for_float_but_not_reverse():
+    cfg = apply_overrides(Config(), ["train.lr=1"])
+    assert cfg.train.lr == 1.0 and isinstance(cfg.train.lr, float)
+    with pytest.raises(ConfigError, match="train.epochs.*integer"):
+        apply_overrides(Config(), ["train.epochs=1.5"])
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("train.nope=1", "unknown key 'nope'"),
+        ("nosection.x=1", "unknown section 'nosection'"),
+        ("train.epochs=abc", "expected an integer"),
+        ("augment.flip=maybe", "expected true/false"),
+        ("loss.mode=bogus", "is not one of"),
+        ("trainepochs", "section.key=value"),
+    ],
+)
+def test_bad_overrides_are_named(override, message):
+    with pytest.raises(ConfigError, match=message):
+        apply_overrides(Config(), [override])
+
+
+def test_bad_file_names_file(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("train:\n  epoch: 3\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml.*unknown key 'epoch'"):
+        load_config(path)
+    with pytest.raises(ConfigError, match="missing.yaml"):
+        load_config(tmp_path / "missing.yaml")
+    with pytest.raises(ConfigError, match="mapping"):
+        config_from_dict({"train": 3})
