@@ -1,0 +1,178 @@
+"""Joint objective (paper eqs. 10-13) and the four unlabeled-data configurations of Table I.
+
+Cell sets (all masks (N,) over the cells the head ran on):
+    positive   G != -1 (visited by the robot)
+    unlabeled  G == -1, and occupied unless `include_empty`
+    normal     unlabeled with d <= r, used only by `normal_anomalous`
+    anomalous  unlabeled with d > r (`anomalous_only`, `normal_anomalous`), or every unlabeled cell
+               (`all_unlabeled`); `none` uses neither (Deep-SVDD: positives only)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from gsat.config import LOSS_MODES
+from gsat.hypersphere import split_unlabeled
+
+
+@dataclass(frozen=True)
+class LossParams:
+    """Plain arguments of the objective (see `LossConfig`)."""
+
+    mode: str = "normal_anomalous"
+    lambda_anom: float = 1.0
+    lambda_recon: float = 1.0
+    lambda_reg: float = 20.0
+    zeta: float = 1e-6
+    include_empty: bool = False
+
+    def __post_init__(self):
+        if self.mode not in LOSS_MODES:
+            raise ValueError(f"loss mode '{self.mode}' is not one of {', '.join(LOSS_MODES)}")
+
+
+def loss_params(cfg) -> LossParams:
+    """Factory: plain loss parameters from a `LossConfig`."""
+    return LossParams(
+        mode=cfg.mode,
+        lambda_anom=cfg.lambda_anom,
+        lambda_recon=cfg.lambda_recon,
+        lambda_reg=cfg.lambda_reg,
+        zeta=cfg.zeta,
+        include_empty=cfg.include_empty,
+    )
+
+
+@dataclass
+class CellSets:
+    """Masks (N,) bool of the cell sets entering the loss terms."""
+
+    positive: torch.Tensor
+    unlabeled: torch.Tensor
+    normal: torch.Tensor  # pulled in with the positives
+    anomalous: torch.Tensor  # pushed out, regressed to 0
+
+
+@dataclass
+class LossBreakdown:
+    """Total and per-term losses (weighted total; terms unweighted) and the set sizes used."""
+
+    total: torch.Tensor  # scalar, differentiable
+    anom: torch.Tensor  # scalar, eq. 10
+    recon: torch.Tensor  # scalar, eq. 11
+    reg: torch.Tensor  # scalar, eq. 12
+    n_pos: int
+    n_normal: int
+    n_anom: int
+    n_unlabeled: int
+
+    def as_floats(self) -> dict[str, float]:
+        """Flat dict of plain numbers for logging (metrics.jsonl, progress bars)."""
+        return {
+            "loss": float(self.total),
+            "anom": float(self.anom),
+            "recon": float(self.recon),
+            "reg": float(self.reg),
+            "n_pos": self.n_pos,
+            "n_normal": self.n_normal,
+            "n_anom": self.n_anom,
+            "n_unlabeled": self.n_unlabeled,
+        }
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of values (N,) over mask (N,); 0 (still in the graph) when the mask is empty."""
+    m = mask.to(values.dtype)
+    return (values * m).sum() / m.sum().clamp(min=1.0)
+
+
+def cell_sets(
+    target: torch.Tensor,
+    occupied: torch.Tensor,
+    distance: torch.Tensor,
+    radius: float | None,
+    mode: str = "normal_anomalous",
+    include_empty: bool = False,
+) -> CellSets:
+    """Positive / unlabeled / normal / anomalous masks (N,) from G per cell (N,) and distances (N,)."""
+    if mode not in LOSS_MODES:
+        raise ValueError(f"loss mode '{mode}' is not one of {', '.join(LOSS_MODES)}")
+    positive = target >= 0.0  # G != -1 (G is -1 or a mean tau in [0, 1])
+    unlabeled = ~positive if include_empty else ~positive & occupied
+    none = torch.zeros_like(positive)
+    if mode == "none":
+        return CellSets(positive, unlabeled, none, none)
+    if mode == "all_unlabeled":
+        return CellSets(positive, unlabeled, none, unlabeled)
+    if radius is None:
+        raise RuntimeError(f"loss mode '{mode}' needs the hypersphere radius: run the radius pass first")
+    normal, anomalous = split_unlabeled(distance, unlabeled, radius)
+    if mode == "anomalous_only":
+        normal = none
+    return CellSets(positive, unlabeled, normal, anomalous)
+
+
+def anomaly_loss(sq_distance: torch.Tensor, sets: CellSets, zeta: float = 1e-6) -> torch.Tensor:
+    """Eq. 10: mean ||z_p - o||^2 + mean ||z_n - o||^2 + mean (||z_a - o||^2 + zeta)^-1; empty set -> 0."""
+    pull_pos = masked_mean(sq_distance, sets.positive)
+    pull_normal = masked_mean(sq_distance, sets.normal)
+    push = masked_mean(1.0 / (sq_distance + zeta), sets.anomalous)
+    return pull_pos + pull_normal + push
+
+
+def reconstruction_loss(recon: torch.Tensor, q: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
+    """Eq. 11 as an MSE: squared error averaged over the D feature dims, then over positive cells.
+
+    The target is the DETACHED q the head receives, so the backbone cannot lower this loss by
+    shrinking its features. (Eq. 11's squared norm = D times this value; lambda_recon absorbs it.)
+    """
+    per_cell = (recon - q.detach()).pow(2).mean(dim=1)  # (N,)
+    return masked_mean(per_cell, positive)
+
+
+def regression_loss(tau_pred: torch.Tensor, target: torch.Tensor, sets: CellSets) -> torch.Tensor:
+    """Eq. 12: mean (t_p - tau)^2 over positives + mean t_a^2 over anomalous cells; empty set -> 0."""
+    pos = masked_mean((tau_pred - target.clamp(min=0.0)).pow(2), sets.positive)
+    anom = masked_mean(tau_pred.pow(2), sets.anomalous)
+    return pos + anom
+
+
+def gsat_loss(
+    latent: torch.Tensor,
+    tau_pred: torch.Tensor,
+    recon: torch.Tensor,
+    q: torch.Tensor,
+    target: torch.Tensor,
+    occupied: torch.Tensor,
+    center: torch.Tensor,
+    radius: float | None,
+    params: LossParams,
+) -> LossBreakdown:
+    """Eq. 13: lambda_anom * L_anom + lambda_recon * L_recon + lambda_reg * L_reg over the cells (N,).
+
+    latent (N, L), tau_pred (N,), recon (N, D), q (N, D), target = G at the cells (N,), occupied (N,),
+    center (L,), radius (None allowed for modes `none` and `all_unlabeled`).
+    """
+    # float32 throughout: under AMP the head emits fp16, where (d^2 + zeta)^-1 can overflow.
+    latent, tau_pred, recon, q = latent.float(), tau_pred.float(), recon.float(), q.float()
+    sq = (latent - center.to(device=latent.device, dtype=torch.float32)).pow(2).sum(dim=1)  # (N,)
+    sets = cell_sets(target, occupied, sq.detach().sqrt(), radius, params.mode, params.include_empty)
+    anom = anomaly_loss(sq, sets, params.zeta)
+    rec = reconstruction_loss(recon, q, sets.positive)
+    reg = regression_loss(tau_pred, target, sets)
+    total = params.lambda_anom * anom + params.lambda_recon * rec + params.lambda_reg * reg
+    counts = torch.stack([sets.positive.sum(), sets.normal.sum(), sets.anomalous.sum(), sets.unlabeled.sum()])
+    n_pos, n_normal, n_anom, n_unl = counts.tolist()  # one device sync
+    return LossBreakdown(
+        total=total,
+        anom=anom.detach(),
+        recon=rec.detach(),
+        reg=reg.detach(),
+        n_pos=n_pos,
+        n_normal=n_normal,
+        n_anom=n_anom,
+        n_unlabeled=n_unl,
+    )

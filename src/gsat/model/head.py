@@ -1,0 +1,51 @@
+"""Traversability head per cell: encoder to the latent z, regression (tau) and reconstruction branches."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def linear_bn_relu_drop(d_in: int, d_out: int, dropout: float) -> nn.Sequential:
+    """Hidden MLP layer: Linear + BN + ReLU + Dropout (paper: every hidden layer)."""
+    return nn.Sequential(nn.Linear(d_in, d_out), nn.BatchNorm1d(d_out), nn.ReLU(), nn.Dropout(dropout))
+
+
+class TraversabilityHead(nn.Module):
+    """alpha: q -> z (two layers); beta: z -> tau (one layer, sigmoid); h: z -> u (two layers).
+
+    z is the raw output of the encoder's last Linear (distances use it). The two branches read
+    BN + ReLU + Dropout of z (the authors' layout; z is a hidden layer of the whole head) when
+    `latent_activation` is True, z itself otherwise.
+    """
+
+    def __init__(
+        self,
+        feature_dim: int = 32,
+        encoder_hidden: int = 16,
+        latent_dim: int = 8,
+        recon_hidden: int = 16,
+        dropout: float = 0.2,
+        latent_activation: bool = True,
+    ):
+        super().__init__()
+        self.encoder = nn.Sequential(
+            linear_bn_relu_drop(feature_dim, encoder_hidden, dropout), nn.Linear(encoder_hidden, latent_dim)
+        )
+        self.latent_act = (
+            nn.Sequential(nn.BatchNorm1d(latent_dim), nn.ReLU(), nn.Dropout(dropout))
+            if latent_activation
+            else nn.Identity()
+        )
+        self.regression = nn.Linear(latent_dim, 1)
+        self.reconstruction = nn.Sequential(
+            linear_bn_relu_drop(latent_dim, recon_hidden, dropout), nn.Linear(recon_hidden, feature_dim)
+        )
+
+    def forward(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Cells q (N, D) -> latent z (N, 8), tau (N,) in (0, 1), reconstruction u (N, D)."""
+        z = self.encoder(q)  # (N, 8)
+        h = self.latent_act(z)  # (N, 8)
+        tau = torch.sigmoid(self.regression(h)).squeeze(-1)  # (N,)
+        recon = self.reconstruction(h)  # (N, D)
+        return z, tau, recon

@@ -1,0 +1,192 @@
+"""GSATNet: pillar encoder -> BEV canvas -> backbone/neck (q) -> per-cell head; dense maps for inference."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from gsat.model.backbone import Backbone, Neck
+from gsat.model.head import TraversabilityHead
+from gsat.model.pillar_encoder import PillarEncoder, linear_cell_index, scatter_to_canvas
+
+
+class CellOutput(NamedTuple):
+    """Head outputs on the selected cells (training path)."""
+
+    q: torch.Tensor  # (N, D) neck features the head receives (not detached)
+    latent: torch.Tensor  # (N, L) z, before any BN/ReLU
+    tau: torch.Tensor  # (N,) predicted traversability in (0, 1)
+    recon: torch.Tensor  # (N, D) reconstruction of q
+    cells: torch.Tensor  # (N, 3) int64 [b, ix, iy]
+    occupied: torch.Tensor  # (N,) bool, the cell holds at least one point
+
+
+class DenseMaps(NamedTuple):
+    """Dense per-cell maps (inference path); cells without points are NaN when empty cells are unknown."""
+
+    tau: torch.Tensor  # (B, nx, ny) predicted traversability
+    distance: torch.Tensor  # (B, nx, ny) ||z - o|| to the given centre (latent units)
+    latent: torch.Tensor  # (B, nx, ny, L)
+    occupied: torch.Tensor  # (B, nx, ny) bool
+
+
+def all_cells(batch_size: int, nx: int, ny: int, device: torch.device) -> torch.Tensor:
+    """Every cell (B*nx*ny, 3) [b, ix, iy] in linear-index order."""
+    b, ix, iy = torch.meshgrid(
+        torch.arange(batch_size, device=device),
+        torch.arange(nx, device=device),
+        torch.arange(ny, device=device),
+        indexing="ij",
+    )
+    return torch.stack([b.reshape(-1), ix.reshape(-1), iy.reshape(-1)], dim=1)
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+class GSATNet(nn.Module):
+    """PointPillars-style feature extractor g (q in R^D per cell) and the traversability head."""
+
+    def __init__(
+        self,
+        nx: int,
+        ny: int,
+        in_features: int = 7,
+        pillar_channels: int = 16,
+        backbone_channels: int = 16,
+        feature_dim: int = 32,
+        encoder_hidden: int = 16,
+        latent_dim: int = 8,
+        recon_hidden: int = 16,
+        dropout: float = 0.2,
+        latent_activation: bool = True,
+    ):
+        super().__init__()
+        self.nx, self.ny = int(nx), int(ny)
+        self.latent_dim = latent_dim
+        self.pillar_encoder = PillarEncoder(in_features, pillar_channels)
+        self.backbone = Backbone(pillar_channels, backbone_channels)
+        self.neck = Neck(backbone_channels, feature_dim)
+        self.head = TraversabilityHead(
+            feature_dim, encoder_hidden, latent_dim, recon_hidden, dropout, latent_activation
+        )
+
+    def feature_map(
+        self, features: torch.Tensor, coords: torch.Tensor, counts: torch.Tensor, batch_size: int
+    ) -> torch.Tensor:
+        """q (B, D, nx, ny) from pillars: features (P, M, 7), coords (P, 3) [b, ix, iy], counts (P,)."""
+        pillar = self.pillar_encoder(features, counts)  # (P, C)
+        canvas = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny)
+        return self.neck(self.backbone(canvas), self.nx, self.ny)  # (B, D, nx, ny)
+
+    def gather_cells(self, q: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """Per-cell features (N, D) of q (B, D, nx, ny) at cells (N, 3)."""
+        b, d = q.shape[:2]
+        flat = q.permute(0, 2, 3, 1).reshape(b * self.nx * self.ny, d)  # (B*nx*ny, D)
+        return flat.index_select(0, linear_cell_index(cells, self.nx, self.ny))  # (N, D)
+
+    def forward(
+        self,
+        features: torch.Tensor,
+        coords: torch.Tensor,
+        counts: torch.Tensor,
+        batch_size: int,
+        include_empty: bool = False,
+    ) -> CellOutput:
+        """Training forward: the head runs on occupied cells (pillar order), or on all cells if include_empty."""
+        q_map = self.feature_map(features, coords, counts, batch_size)  # (B, D, nx, ny)
+        if include_empty:
+            cells = all_cells(batch_size, self.nx, self.ny, features.device)  # (B*nx*ny, 3)
+            occupied = torch.zeros(len(cells), dtype=torch.bool, device=features.device)
+            occupied[linear_cell_index(coords, self.nx, self.ny)] = True
+        else:
+            cells = coords  # (P, 3): pillars are unique per cell
+            occupied = torch.ones(len(cells), dtype=torch.bool, device=features.device)
+        q = self.gather_cells(q_map, cells)  # (N, D)
+        z, tau, recon = self.head(q)
+        return CellOutput(q=q, latent=z, tau=tau, recon=recon, cells=cells, occupied=occupied)
+
+    def dense_maps(
+        self,
+        features: torch.Tensor,
+        coords: torch.Tensor,
+        counts: torch.Tensor,
+        batch_size: int,
+        center: torch.Tensor,
+        empty_unknown: bool = True,
+    ) -> DenseMaps:
+        """Dense tau, distance to `center` (L,) and latent maps; call in eval mode for inference.
+
+        With `empty_unknown` the head runs on the occupied cells only and empty cells are NaN;
+        otherwise it runs on every cell (in training mode those would then enter the BN statistics).
+        """
+        q_map = self.feature_map(features, coords, counts, batch_size)  # (B, D, nx, ny)
+        n = batch_size * self.nx * self.ny
+        lin = linear_cell_index(coords, self.nx, self.ny)  # (P,)
+        occupied = torch.zeros(n, dtype=torch.bool, device=features.device).index_put(
+            (lin,), torch.ones_like(lin, dtype=torch.bool)
+        )
+        if empty_unknown:
+            z_cells, tau_cells, _ = self.head(self.gather_cells(q_map, coords))  # (P, L), (P,)
+            latent = torch.full((n, self.latent_dim), float("nan"), dtype=z_cells.dtype, device=q_map.device)
+            latent = latent.index_put((lin,), z_cells)  # (B*nx*ny, L)
+            tau = torch.full((n,), float("nan"), dtype=tau_cells.dtype, device=q_map.device)
+            tau = tau.index_put((lin,), tau_cells)  # (B*nx*ny,)
+        else:
+            flat = q_map.permute(0, 2, 3, 1).reshape(n, q_map.shape[1])  # (B*nx*ny, D)
+            latent, tau, _ = self.head(flat)
+        distance = torch.linalg.vector_norm(latent - center.to(latent.dtype), dim=1)  # (B*nx*ny,)
+        shape = (batch_size, self.nx, self.ny)
+        return DenseMaps(
+            tau=tau.reshape(shape),
+            distance=distance.reshape(shape),
+            latent=latent.reshape(*shape, self.latent_dim),
+            occupied=occupied.reshape(shape),
+        )
+
+
+class GSATInference(nn.Module):
+    """Single-scan inference wrapper for export (ONNX opset 17, TorchScript): dense layers out.
+
+    forward(features (P, M, 7) float32, coords (P, 2) int64 [ix, iy], counts (P,) int64)
+      -> tau (nx, ny), distance (nx, ny) to the stored centre, latent (nx, ny, L); NaN on empty cells
+         when `empty_unknown`. P is the only dynamic axis. Wraps a trained net in eval mode.
+    """
+
+    def __init__(self, net: GSATNet, center: torch.Tensor, empty_unknown: bool = True):
+        super().__init__()
+        self.net = net
+        self.register_buffer("center", center.detach().clone().float().reshape(-1))  # (L,)
+        self.empty_unknown = empty_unknown
+        self.eval()
+
+    def train(self, mode: bool = True) -> GSATInference:
+        """Stays in eval mode whatever `mode` is (BN running statistics, no dropout)."""
+        return super().train(False)
+
+    def forward(
+        self, features: torch.Tensor, coords: torch.Tensor, counts: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Dense (tau, distance, latent) of one scan's pillars."""
+        coords3 = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)  # (P, 3) [0, ix, iy]
+        maps = self.net.dense_maps(features, coords3, counts, 1, self.center, self.empty_unknown)
+        return maps.tau[0], maps.distance[0], maps.latent[0]
+
+
+def build_model(cfg, nx: int, ny: int) -> GSATNet:
+    """Factory: a GSATNet for an nx x ny grid with the widths of a `ModelConfig`."""
+    return GSATNet(
+        nx,
+        ny,
+        pillar_channels=cfg.pillar_channels,
+        backbone_channels=cfg.backbone_channels,
+        feature_dim=cfg.feature_dim,
+        encoder_hidden=cfg.encoder_hidden,
+        latent_dim=cfg.latent_dim,
+        recon_hidden=cfg.recon_hidden,
+        dropout=cfg.dropout,
+    )

@@ -1,0 +1,172 @@
+"""GSATNet: sizes, cell selection, head BN isolation from empty cells, dense maps, export, overfitting."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from gsat.batching import cell_values, collate
+from gsat.bev import Grid, pillarize
+from gsat.config import ModelConfig
+from gsat.hypersphere import Hypersphere, SphereStats
+from gsat.losses import LossParams, gsat_loss
+from gsat.model import GSATInference, GSATNet, build_model, count_parameters
+
+
+def _batch(nx=12, ny=11, b=2, seed=0):
+    grid = Grid(-nx * 0.15 / 2, -ny * 0.15 / 2, 0.15, nx, ny)
+    rng = np.random.default_rng(seed)
+    pillars, sups = [], []
+    for i in range(b):
+        n = 300
+        xy = rng.uniform([grid.x_min, grid.y_min], [grid.x_max * 0.2, grid.y_max], (n, 2))  # right part empty
+        z = np.where(xy[:, 1] > 0, rng.normal(0, 0.02, n), rng.uniform(0, 1.5, n))  # flat vs clutter
+        pillars.append(pillarize(np.c_[xy, z].astype(np.float32), grid, seed=i))
+        g = np.full(grid.shape, -1.0, np.float32)
+        g[: nx // 3, ny // 2 + 1 :] = 0.9  # visited flat cells
+        sups.append(g)
+    return collate(pillars, sups)
+
+
+def test_parameter_count_matches_the_authors_size():
+    net = build_model(ModelConfig(), 160, 160)
+    n = count_parameters(net)
+    print(f"GSATNet parameters: {n}")
+    assert 11_000 <= n <= 12_000  # paper/authors: about 11.5k
+
+
+def test_forward_selects_occupied_cells_or_all_cells():
+    batch = _batch()
+    net = GSATNet(batch.grid.nx, batch.grid.ny)
+    out = net(batch.features, batch.coords, batch.counts, batch.batch_size)
+    p = len(batch.counts)
+    assert out.q.shape == (p, 32) and out.latent.shape == (p, 8) and out.recon.shape == (p, 32)
+    assert out.tau.shape == (p,) and ((out.tau > 0) & (out.tau < 1)).all()
+    assert torch.equal(out.cells, batch.coords) and out.occupied.all()
+    full = net(batch.features, batch.coords, batch.counts, batch.batch_size, include_empty=True)
+    assert full.cells.shape == (batch.batch_size * batch.grid.nx * batch.grid.ny, 3)
+    assert torch.equal(full.occupied, cell_values(batch.occupancy, full.cells))
+
+
+def test_empty_cells_do_not_reach_the_head_bn_statistics():
+    batch = _batch()
+    torch.manual_seed(0)
+    net = GSATNet(batch.grid.nx, batch.grid.ny).train()
+    out = net(batch.features, batch.coords, batch.counts, batch.batch_size)
+    bn = net.head.encoder[0][1]
+    h = net.head.encoder[0][0](out.q).detach()  # (P, 16) pre-BN activations of the occupied cells
+    torch.testing.assert_close(bn.running_mean, bn.momentum * h.mean(0))
+    # Running on all cells (the include_empty mode) would give different statistics.
+    torch.manual_seed(0)
+    net2 = GSATNet(batch.grid.nx, batch.grid.ny).train()
+    net2(batch.features, batch.coords, batch.counts, batch.batch_size, include_empty=True)
+    assert not torch.allclose(net2.head.encoder[0][1].running_mean, bn.running_mean)
+
+
+def test_dense_maps_agree_with_the_cell_forward_and_mark_empty_unknown():
+    batch = _batch()
+    net = GSATNet(batch.grid.nx, batch.grid.ny).eval()
+    center = torch.randn(8)
+    with torch.no_grad():
+        out = net(batch.features, batch.coords, batch.counts, batch.batch_size)
+        maps = net.dense_maps(batch.features, batch.coords, batch.counts, batch.batch_size, center)
+        full = net.dense_maps(batch.features, batch.coords, batch.counts, batch.batch_size, center, False)
+    assert maps.tau.shape == (2, batch.grid.nx, batch.grid.ny) and maps.latent.shape[-1] == 8
+    assert torch.equal(maps.occupied, batch.occupancy)
+    assert torch.isnan(maps.tau[~batch.occupancy]).all() and not torch.isnan(maps.tau[batch.occupancy]).any()
+    torch.testing.assert_close(cell_values(maps.tau, out.cells), out.tau)
+    torch.testing.assert_close(cell_values(maps.distance, out.cells), (out.latent - center).norm(dim=1))
+    torch.testing.assert_close(full.tau[batch.occupancy], maps.tau[batch.occupancy])
+    assert not torch.isnan(full.tau).any()
+
+
+def test_single_scan_inference_wrapper_matches_and_exports_to_onnx(tmp_path):
+    batch = _batch(b=1)
+    net = GSATNet(batch.grid.nx, batch.grid.ny)
+    inf = GSATInference(net, torch.randn(8))
+    inf.train()  # stays in eval mode
+    assert not net.training
+    args = (batch.features, batch.coords[:, 1:], batch.counts)
+    with torch.no_grad():
+        tau, dist, latent = inf(*args)
+        ref = net.dense_maps(batch.features, batch.coords, batch.counts, 1, inf.center)
+    torch.testing.assert_close(tau, ref.tau[0], equal_nan=True)
+    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    path = tmp_path / "gsat.onnx"
+    names = ["features", "coords", "counts"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            inf,
+            args,
+            str(path),
+            opset_version=17,
+            input_names=names,
+            output_names=["tau", "distance", "latent"],
+            dynamic_axes={n: {0: "P"} for n in names},
+            dynamo=False,
+        )
+    sess = ort.InferenceSession(str(path))
+    half = len(batch.counts) // 2  # a different number of pillars than at export time
+    small = [a[:half].numpy() for a in args]
+    got = sess.run(None, dict(zip(names, small, strict=True)))
+    with torch.no_grad():
+        want = inf(*[torch.from_numpy(a) for a in small])
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w.numpy(), atol=1e-5)
+
+
+def test_tiny_model_overfits_a_tiny_batch():
+    torch.manual_seed(0)
+    batch = _batch(nx=16, ny=16)
+    net = GSATNet(16, 16)
+    opt = torch.optim.Adam(net.parameters(), lr=5e-3)
+    sphere = Hypersphere(8)
+    params = LossParams()
+    target = cell_values(batch.supervision, batch.coords)
+
+    def refresh():
+        net.eval()
+        with torch.no_grad():
+            z = net(batch.features, batch.coords, batch.counts, 2).latent[target >= 0]
+        stats = SphereStats(8)
+        stats.add(z)
+        sphere.update_center(stats.mean_latent(), 0)
+        stats = SphereStats(8)
+        stats.add(z, sphere.center)
+        sphere.update_radius(stats.mean_distance())
+        net.train()
+
+    losses = []
+    for step in range(30):
+        if step % 10 == 0:
+            refresh()
+        out = net(batch.features, batch.coords, batch.counts, 2)
+        loss = gsat_loss(
+            out.latent, out.tau, out.recon, out.q, target, out.occupied, sphere.center, sphere.radius, params
+        )
+        opt.zero_grad()
+        loss.total.backward()
+        opt.step()
+        losses.append(loss.total.item())
+    print("losses", np.round(losses, 3))
+    assert np.isfinite(losses).all()
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:3])
+
+
+def test_runs_under_autocast():
+    """Mixed precision (CPU bf16 here; CUDA fp16 in training): forward, loss, backward and dense maps."""
+    batch = _batch()
+    net = GSATNet(batch.grid.nx, batch.grid.ny)
+    target = cell_values(batch.supervision, batch.coords)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(batch.features, batch.coords, batch.counts, 2)
+        loss = gsat_loss(out.latent, out.tau, out.recon, out.q, target, out.occupied, torch.zeros(8), 1.0, LossParams())
+    assert loss.total.dtype == torch.float32 and torch.isfinite(loss.total)
+    loss.total.backward()
+    net.eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        maps = net.dense_maps(batch.features, batch.coords, batch.counts, 2, torch.zeros(8))
+    assert torch.isfinite(maps.tau[batch.occupancy]).all()

@@ -1,0 +1,66 @@
+"""Pillar encoder masking, its BN statistics, and the batched scatter to the BEV canvas."""
+
+import torch
+
+from gsat.model.pillar_encoder import PillarEncoder, point_mask, scatter_to_canvas
+
+
+def _pillars(p=50, m=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    features = torch.randn(p, m, 7, generator=g)
+    counts = torch.randint(1, m + 1, (p,), generator=g)
+    features = features * point_mask(counts, m)[..., None]  # zero padding, as pillarize produces
+    return features, counts
+
+
+def test_padding_does_not_change_the_output():
+    features, counts = _pillars()
+    garbage = features + 100.0 * (~point_mask(counts, features.shape[1]))[..., None]  # huge padded slots
+    for train in (True, False):
+        torch.manual_seed(0)
+        enc = PillarEncoder().train(train)
+        a = enc(features, counts)
+        torch.manual_seed(0)
+        enc2 = PillarEncoder().train(train)
+        b = enc2(garbage, counts)
+        torch.testing.assert_close(a, b)
+        if train:
+            torch.testing.assert_close(enc.bn.running_mean, enc2.bn.running_mean)
+            torch.testing.assert_close(enc.bn.running_var, enc2.bn.running_var)
+
+
+def test_bn_statistics_come_from_real_points_only():
+    features, counts = _pillars()
+    enc = PillarEncoder().train()
+    enc(features, counts)
+    x = enc.linear(features)[point_mask(counts, features.shape[1])]  # (N_real, 16)
+    mom = enc.bn.momentum
+    torch.testing.assert_close(enc.bn.running_mean, mom * x.mean(0).detach())
+    torch.testing.assert_close(enc.bn.running_var, (1 - mom) + mom * x.var(0, unbiased=True).detach())
+
+
+def test_max_over_points_matches_a_per_pillar_reference():
+    features, counts = _pillars(p=6)
+    enc = PillarEncoder().eval()
+    out = enc(features, counts)
+    for i in range(6):  # reference loop in the test only
+        y = torch.relu(enc.bn(enc.linear(features[i, : counts[i]])))
+        torch.testing.assert_close(out[i], y.max(0).values)
+
+
+def test_scatter_puts_pillars_at_their_cells():
+    feats = torch.arange(3 * 4, dtype=torch.float32).reshape(3, 4) + 1.0  # (P=3, C=4)
+    coords = torch.tensor([[0, 1, 2], [1, 0, 0], [1, 4, 3]])  # [b, ix, iy]
+    canvas = scatter_to_canvas(feats, coords, batch_size=2, nx=5, ny=4)
+    assert canvas.shape == (2, 4, 5, 4)
+    for k, (b, ix, iy) in enumerate(coords.tolist()):
+        torch.testing.assert_close(canvas[b, :, ix, iy], feats[k])
+    assert int((canvas != 0).any(1).sum()) == 3  # nothing else written
+
+
+def test_export_path_equals_the_sparse_path_in_eval():
+    features, counts = _pillars(p=40)
+    enc = PillarEncoder()
+    enc(features, counts)  # one training step moves the running statistics away from 0 / 1
+    enc.eval()
+    torch.testing.assert_close(enc.forward_dense(features, counts), enc(features, counts))
