@@ -1,0 +1,207 @@
+"""Operator routes: biased goals along the main trail, shortest paths on a platform cost raster.
+
+The operator drives the main loop in one direction (chosen by the route seed), keeping mostly to
+one side of the trail; the legged operator also sends a share of its goals into low bushes and
+rough ground beside the trail. Paths between goals are Dijkstra shortest paths on an 8-connected
+planning grid whose cells keep `radius` clearance to every cell the platform cannot enter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from gsat.bev import Grid
+from gsat.sim.config import DriveConfig
+from gsat.sim.platform import LOW_BUSH_VEG, PlatformModel
+from gsat.sim.terrain import POINT_STEP, bilinear, cell_centres, resample_polyline
+
+ROUTE_STEP = 0.1  # [m] spacing of route points
+
+
+@dataclass
+class Route:
+    """A drivable polyline and how it was chosen."""
+
+    points: np.ndarray  # (M, 2) [m], ROUTE_STEP apart
+    direction: int  # +1 along the loop's point order, -1 against it
+    side: int  # preferred side: +1 left, -1 right of the direction of travel
+    goals: np.ndarray  # (G, 2) [m] goals actually reached
+    excursions: int  # goals off the trail (legged)
+
+
+@dataclass
+class Planner:
+    """Cost raster, allowed mask and clearance of one platform on one world (fine resolution)."""
+
+    grid: Grid
+    cost: np.ndarray  # (nx, ny) cost per metre, inf where not allowed
+    clearance: np.ndarray  # (nx, ny) [m] distance to the nearest blocked cell
+    allowed: np.ndarray  # (nx, ny) bool
+
+
+def make_planner(world, model: PlatformModel, cfg: DriveConfig, direction: int, side: int) -> Planner:
+    """Platform cost raster: tau, off-trail and bush penalties, the preferred side, clearance."""
+    r = world.rasters
+    t = world.terrain
+    grid = world.grid
+    clearance = ndimage.distance_transform_edt(~model.blocked) * grid.resolution  # [m]
+    allowed = clearance >= model.cfg.radius
+    gt = r[f"gt_{model.name}"]
+    on = t.on_trail
+    hw = np.maximum(t.trail_half_width, 0.5)
+    lat_pref = side * direction * cfg.side_offset * hw
+    main = on & (t.trail_id == 0)
+    cost = (
+        1.0
+        + 8.0 * (1.0 - gt)
+        + model.cfg.off_trail_cost * ~on
+        + model.cfg.bush_cost * (r["veg_kind"] == LOW_BUSH_VEG)
+        + 4.0 * main * ((t.trail_lat - lat_pref) / hw) ** 2
+        + 3.0 * np.clip(1.5 - clearance, 0.0, 1.5)
+    )
+    cost = np.where(allowed, cost, np.inf)
+    return Planner(grid, cost, clearance, allowed)
+
+
+def shortest_path(
+    planner: Planner, start: np.ndarray, goal: np.ndarray, factor: int, margin: float = 10.0
+) -> np.ndarray | None:
+    """Path (M, 2) [m] from start to goal through planning cells (factor x factor fine cells), or None."""
+    g = planner.grid
+    res = g.resolution * factor
+    lo = np.minimum(start, goal) - margin
+    hi = np.maximum(start, goal) + margin
+    i0 = max(int((lo[0] - g.x_min) / res), 0)
+    j0 = max(int((lo[1] - g.y_min) / res), 0)
+    i1 = min(int((hi[0] - g.x_min) / res) + 1, g.nx // factor)
+    j1 = min(int((hi[1] - g.y_min) / res) + 1, g.ny // factor)
+    if i1 - i0 < 2 or j1 - j0 < 2:
+        return None
+    block = planner.cost[i0 * factor : i1 * factor, j0 * factor : j1 * factor]
+    nx, ny = i1 - i0, j1 - j0
+    cost = block.reshape(nx, factor, ny, factor).mean(axis=(1, 3))  # inf if any fine cell is not allowed
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    rows, cols, w = [], [], []
+    for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+        i_a, i_b = max(0, -di), nx - max(0, di)  # rows of a; b = a shifted by (di, dj)
+        j_a, j_b = max(0, -dj), ny - max(0, dj)
+        a = idx[i_a:i_b, j_a:j_b]
+        b = idx[i_a + di : i_b + di, j_a + dj : j_b + dj]
+        ca, cb = cost.ravel()[a.ravel()], cost.ravel()[b.ravel()]
+        ok = np.isfinite(ca) & np.isfinite(cb)
+        rows.append(a.ravel()[ok])
+        cols.append(b.ravel()[ok])
+        w.append(0.5 * (ca[ok] + cb[ok]) * res * np.hypot(di, dj))
+    graph = csr_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(nx * ny,) * 2)
+
+    def node(p: np.ndarray) -> int | None:
+        """Planning node of a point: its cell if allowed, else the nearest allowed cell within 1 m."""
+        ci = int(np.clip((p[0] - g.x_min) / res - i0, 0, nx - 1))
+        cj = int(np.clip((p[1] - g.y_min) / res - j0, 0, ny - 1))
+        if np.isfinite(cost[ci, cj]):
+            return ci * ny + cj
+        # Nearest allowed planning cell within 1 m.
+        ii, jj = np.nonzero(np.isfinite(cost))
+        if len(ii) == 0:
+            return None
+        d = np.hypot(ii - ci, jj - cj)
+        k = int(np.argmin(d))
+        return int(ii[k] * ny + jj[k]) if d[k] * res <= 1.0 else None
+
+    src, dst = node(start), node(goal)
+    if src is None or dst is None:
+        return None
+    dist, pred = dijkstra(graph, directed=False, indices=src, return_predecessors=True)
+    if not np.isfinite(dist[dst]):
+        return None
+    chain = [dst]
+    while chain[-1] != src:  # walk the predecessor chain (one step per planning cell of the path)
+        chain.append(int(pred[chain[-1]]))
+    cells = np.asarray(chain[::-1])
+    ci, cj = np.divmod(cells, ny)
+    return np.stack([g.x_min + (i0 + ci + 0.5) * res, g.y_min + (j0 + cj + 0.5) * res], axis=1)
+
+
+def smooth_path(points: np.ndarray, planner: Planner, radius: float, window: float = 1.6) -> np.ndarray:
+    """Path resampled at ROUTE_STEP and smoothed by a moving average, kept where it stays clear."""
+    pts = resample_polyline(points, ROUTE_STEP, loop=False)
+    k = max(int(window / ROUTE_STEP) | 1, 3)
+    if len(pts) <= k:
+        return pts
+    sm = np.stack([ndimage.uniform_filter1d(pts[:, d], k, mode="nearest") for d in range(2)], axis=1)
+    clear = bilinear(planner.grid, planner.clearance, sm)
+    ok = ndimage.binary_erosion(clear >= radius, iterations=3, border_value=1)
+    return np.where(ok[:, None], sm, pts)
+
+
+def excursion_goal(world, planner: Planner, anchor: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
+    """A reachable cell in low bushes or rough ground 2-10 m from `anchor` (legged), or None."""
+    g = world.grid
+    r = world.rasters
+    X, Y = cell_centres(g)
+    d = np.hypot(X - anchor[0], Y - anchor[1])
+    rough = world.factors.rho > 0.02
+    cand = (
+        planner.allowed
+        & (planner.clearance >= 0.8)
+        & (d > 2.0)
+        & (d < 10.0)
+        & ((r["veg_kind"] == LOW_BUSH_VEG) | rough)
+    )
+    flat = np.flatnonzero(cand)
+    if len(flat) == 0:
+        return None
+    c = int(rng.choice(flat))
+    return np.array([X.ravel()[c], Y.ravel()[c]])
+
+
+def plan_route(world, model: PlatformModel, cfg: DriveConfig, rng: np.random.Generator, length: float) -> Route:
+    """A route of at least `length` [m] (if the world allows) along the main loop, biased in side and direction."""
+    loop = world.terrain.trails[0]
+    direction = int(rng.choice([-1, 1]))
+    side = -1 if rng.random() < 0.7 else 1
+    planner = make_planner(world, model, cfg, direction, side)
+    factor = max(1, int(round(cfg.plan_resolution / world.grid.resolution)))
+    m = len(loop.points)
+    k = int(rng.integers(0, m))
+    step = max(1, int(cfg.goal_spacing / POINT_STEP))
+    tang = np.gradient(np.concatenate([loop.points[-1:], loop.points, loop.points[:1]]), axis=0)[1:-1]
+    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
+    left = np.c_[-tang[:, 1], tang[:, 0]]
+
+    def trail_goal(i: int) -> np.ndarray:
+        """Goal beside loop point i: on the preferred side with probability side_keep."""
+        s = side if rng.random() < cfg.side_keep else -side
+        lat = s * direction * cfg.side_offset * loop.half_width[i] * rng.uniform(0.6, 1.3)
+        return loop.points[i] + lat * left[i]
+
+    pos = trail_goal(k)
+    if bilinear(world.grid, planner.clearance, pos[None])[0] < model.cfg.radius:
+        pos = loop.points[k]
+    pieces, goals, excursions, total, misses = [pos[None]], [], 0, 0.0, 0
+    while total < length and misses < 12:
+        k = (k + direction * step) % m
+        goal = None
+        if model.name == "legged" and rng.random() < cfg.excursion_share:
+            goal = excursion_goal(world, planner, loop.points[k], rng)
+        off_trail = goal is not None
+        goal = trail_goal(k) if goal is None else goal
+        path = shortest_path(planner, pos, goal, factor)
+        if path is None:
+            misses += 1
+            continue
+        misses = 0
+        excursions += off_trail
+        pieces.append(path)
+        goals.append(goal)
+        total += float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+        pos = path[-1]
+    pts = np.concatenate(pieces)
+    keep = np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6]
+    pts = smooth_path(pts[keep], planner, model.cfg.radius)
+    return Route(pts, direction, side, np.asarray(goals).reshape(-1, 2), excursions)

@@ -1,0 +1,1 @@
+"""Figures (matplotlib, Agg backend); numerical modules never import this package."""
