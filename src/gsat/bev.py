@@ -9,6 +9,9 @@ import numpy as np
 from gsat.data.ontology import ANOMALOUS, NORMAL, UNKNOWN
 
 N_FEATURES = 7  # x_l, y_l, z, x_c, y_c, z_c, sigma_z
+_BLAS_ROWS = 12288  # rows per sgemm call: 7 * 12288 * 3 <= 65536 * 4, OpenBLAS's threading threshold
+# (3, 7) copies a point's [x_l, y_l, z] into feature columns 0-2 and 3-5.
+_SPREAD = np.array([[1, 0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 1, 0, 0], [0, 0, 1, 0, 0, 1, 0]], dtype=np.float32)
 
 
 @dataclass(frozen=True)
@@ -92,6 +95,52 @@ def crop_points(points: np.ndarray, grid: Grid, z_min: float, z_max: float) -> n
     )
 
 
+def _sort_by_cell(
+    key: np.ndarray, idx: np.ndarray, n_cells: int, n_points: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Order (n,) of the points idx (n,) by cell key (n,), random within a cell, and the sorted keys (n,) uint64.
+
+    One value sort of packed uint64 words [cell | 32 random bits | point index] (AVX-512 accelerated in
+    numpy >= 2) replaces an argsort plus a per-pillar shuffle: the first M points of every cell are then
+    a uniform random subset (a tie of the >= 16, usually 32, random bits falls back to input order).
+    """
+    cell_bits = max(1, (n_cells - 1).bit_length())
+    idx_bits = max(1, (n_points - 1).bit_length())
+    rand_bits = 64 - cell_bits - idx_bits
+    if rand_bits < 16:  # huge grids or clouds: lexsort fallback (slower, same semantics)
+        o = np.lexsort((rng.random(len(idx)), key))
+        return idx[o], key[o].astype(np.uint64)
+    u64 = np.uint64
+    word = np.left_shift(key, u64(64 - cell_bits), dtype=u64)
+    # 32 random bits per point from half as many raw 64-bit draws, shifted above the index field.
+    rand32 = rng.bit_generator.random_raw(len(idx) // 2 + 1).view(np.uint32)[: len(idx)]
+    rand = np.left_shift(rand32, u64(idx_bits), dtype=u64)
+    if rand_bits < 32:
+        rand &= u64((1 << (64 - cell_bits)) - 1)
+    rand |= idx.view(u64)
+    word |= rand
+    word.sort()
+    keys = word >> u64(64 - cell_bits)
+    word &= u64((1 << idx_bits) - 1)
+    return word.view(np.intp), keys
+
+
+def _pillar_sums(pts: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Float64 sums (4, P) of x_l, y_l, z, z^2 over pillars (starts, counts (P,)), from float32 rows (3, n).
+
+    float32 z squared is exact in float64, so E[z^2] - E[z]^2 only loses ~1e-15 m^2.
+    """
+    n_pil = len(starts)
+    if pts.shape[1] < 8 * n_pil:  # many tiny pillars: bincount (cost per point) beats reduceat (per segment)
+        pid = np.repeat(np.arange(n_pil), counts)  # (n,) pillar of each sorted point
+        rows = [*pts, np.square(pts[2], dtype=np.float64)]
+        return np.stack([np.bincount(pid, row, n_pil) for row in rows])
+    p64 = np.empty((4, pts.shape[1]))  # reduceat is fastest on float64 input
+    p64[:3] = pts
+    np.square(p64[2], out=p64[3])
+    return np.add.reduceat(p64, starts, axis=1)
+
+
 def pillarize(
     points: np.ndarray,
     grid: Grid,
@@ -104,39 +153,91 @@ def pillarize(
 
     Pillar means and sigma_z are taken over all points of the pillar, before the cap to M.
     """
+    from scipy.linalg.blas import sgemm  # local: keeps `import gsat.bev` light
+
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    pts = np.asarray(points[:, :3], dtype=np.float32)
-    keep = crop_points(pts, grid, z_min, z_max)
-    pts = pts[keep]
-    ix, iy, _ = grid.cell_index(pts)
-    key = ix * grid.ny + iy  # (N,) linear cell index
-    # Random order first, then a stable sort by cell: the first M points of each cell are a random subset.
-    order = rng.permutation(len(pts))
-    order = order[np.argsort(key[order], kind="stable")]
-    key = key[order]
-    pts = pts[order]
-    cells, start, counts_all = np.unique(key, return_index=True, return_counts=True)
-    pillar = np.repeat(np.arange(len(cells)), counts_all)  # (N,) pillar of each sorted point
-    rank = np.arange(len(pts)) - start[pillar]  # position of the point inside its pillar
-    n = counts_all.astype(np.float64)
-    mean = np.stack([np.bincount(pillar, pts[:, d], len(cells)) for d in range(3)], axis=1) / n[:, None]
-    var_z = np.bincount(pillar, (pts[:, 2] - mean[pillar, 2]) ** 2, len(cells)) / n
-    pix = (cells // grid.ny).astype(np.int32)
-    piy = (cells % grid.ny).astype(np.int32)
-    cx = grid.x_min + (pix + 0.5) * grid.resolution
-    cy = grid.y_min + (piy + 0.5) * grid.resolution
-    sel = rank < max_points
-    p, r, q = pillar[sel], rank[sel], pts[sel]
-    features = np.zeros((len(cells), max_points, N_FEATURES), dtype=np.float32)
-    features[p, r, 0] = q[:, 0] - cx[p]
-    features[p, r, 1] = q[:, 1] - cy[p]
-    features[p, r, 2] = q[:, 2]
-    features[p, r, 3:6] = q - mean[p]
-    features[p, r, 6] = np.sqrt(var_z)[p]
+    m = int(max_points)
+    nx, ny, res = grid.nx, grid.ny, grid.resolution
+    n_cells = nx * ny
+    pts = np.array(np.asarray(points)[:, :3].T, dtype=np.float32, order="C")  # (3, N) own copy: x, y, z [m]
+    x, y, z = pts
+    idx = np.flatnonzero(crop_points(pts.T, grid, z_min, z_max))  # (n,) points kept
+    n = len(idx)
+    if n == 0:
+        return Pillars(np.zeros((0, m, N_FEATURES), np.float32), np.zeros((0, 2), np.int32),
+                       np.zeros(0, np.int32), grid)
+
+    # Cell index as in Grid.cell_index (float32), capped against rounding just below x_max. Only the
+    # cropped points' keys are used, so garbage (and silenced warnings) from NaN or far points do not matter.
+    kdt = np.uint16 if n_cells <= 1 << 16 else np.uint32 if n_cells <= 1 << 32 else np.uint64
+    with np.errstate(invalid="ignore"):
+        fx = x - grid.x_min
+        fx /= res
+        np.floor(fx, out=fx)
+        np.minimum(fx, nx - 1, out=fx)
+        fy = y - grid.y_min
+        fy /= res
+        np.floor(fy, out=fy)
+        np.minimum(fy, ny - 1, out=fy)
+        key = fx.astype(kdt)  # (N,) linear cell index ix * ny + iy
+        key *= kdt(ny)
+        key += fy.astype(kdt)
+        # In place: x, y become the offsets x_l, y_l from the cell centre x_min + (ix + 0.5) res [m].
+        fx *= np.float32(res)
+        fx += np.float32(grid.x_min + 0.5 * res)
+        x -= fx
+        fy *= np.float32(res)
+        fy += np.float32(grid.y_min + 0.5 * res)
+        y -= fy
+
+    order, keys = _sort_by_cell(key[idx], idx, n_cells, len(x), rng)  # (n,), (n,)
+    first = np.empty(n, dtype=bool)
+    first[0] = True
+    np.not_equal(keys[1:], keys[:-1], out=first[1:])
+    starts = np.flatnonzero(first)  # (P,) first sorted point of each pillar
+    n_pil = len(starts)
+    counts = np.diff(starts, append=n)  # (P,) points per pillar before the cap
+
+    pts = np.take(pts, order, axis=1)  # (3, n) x_l, y_l, z sorted by pillar
+    mean = _pillar_sums(pts, starts, counts) / counts  # (4, P) means of x_l, y_l, z [m] and z^2 [m^2]
+    var_z = np.maximum(mean[3] - mean[2] ** 2, 0.0)  # (P,) population variance of z [m^2]
+    table = np.zeros((n_pil, N_FEATURES), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0]
+    table[:, 3:6] = -mean[:3].T  # minus the mean offsets from the cell centre and the mean z [m]
+    table[:, 6] = np.sqrt(var_z)
+
+    # The first min(count, M) sorted points of each pillar are kept (a random subset: random order in a
+    # cell); kept point j of pillar p goes to row p * M + j of the (P * M, 7) feature matrix.
+    kept_counts = np.minimum(counts, m)  # (P,)
+    row0 = np.arange(0, n_pil * m, m)  # (P,) first feature row of each pillar
+    if counts.max() <= m:
+        kpid = np.repeat(np.arange(n_pil), counts)  # (n,) pillar of each (kept) point
+        slot = (row0 - starts)[kpid]
+        slot += np.arange(n)
+    else:
+        kept_start = np.cumsum(kept_counts) - kept_counts  # (P,) first kept point of each pillar
+        kpid = np.repeat(np.arange(n_pil), kept_counts)  # (n_kept,) pillar of each kept point
+        rank = np.arange(len(kpid))
+        slot = (row0 - kept_start)[kpid] + rank
+        pts = np.take(pts, (starts - kept_start)[kpid] + rank, axis=1)  # (3, n_kept)
+
+    # Rows (n_kept, 7) = table[kpid] + [xl yl z] @ _SPREAD by BLAS (exact: products with 1 and 0), in
+    # blocks small enough that OpenBLAS stays on this thread (its spinning helpers stall a loaded machine).
+    feat = np.take(table, kpid, axis=0)
+    for i in range(0, len(kpid), _BLAS_ROWS):
+        blk = slice(i, i + _BLAS_ROWS)
+        sgemm(1.0, _SPREAD.T, pts[:, blk].T, beta=1.0, c=feat[blk].T, trans_b=1, overwrite_c=1)
+    features = np.zeros((n_pil, m, N_FEATURES), dtype=np.float32)
+    row = np.dtype((np.void, 4 * N_FEATURES))  # one 28-byte feature row, scattered as a unit
+    np.put(features.view(row).reshape(-1), slot, feat.view(row).reshape(-1))
+
+    cells = keys[starts].astype(np.int64)  # (P,) linear cell index
+    coords = np.empty((n_pil, 2), dtype=np.int32)  # [ix, iy] by // and - (np.divmod is not vectorized)
+    coords[:, 0] = cells // ny
+    coords[:, 1] = cells - coords[:, 0] * ny
     return Pillars(
         features=features,
-        coords=np.stack([pix, piy], axis=1),
-        counts=np.minimum(counts_all, max_points).astype(np.int32),
+        coords=coords,
+        counts=kept_counts.astype(np.int32),
         grid=grid,
     )
 

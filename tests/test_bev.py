@@ -1,0 +1,371 @@
+"""BEV grid, pillarization (against a per-point reference), label projection and point counts."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from gsat.bev import (
+    N_FEATURES,
+    Grid,
+    _sort_by_cell,
+    crop_points,
+    pillarize,
+    point_counts,
+    project_labels,
+)
+from gsat.data.ontology import ANOMALOUS, NORMAL, UNKNOWN
+
+M = 32
+
+
+# ---------------------------------------------------------------------------------------------------
+# Reference: one point at a time, plain Python floats. Slow and obviously correct.
+
+
+def reference_pillars(points, grid, z_min=-2.0, z_max=2.0):
+    """{(ix, iy): [(x, y, z), ...]} of all cropped points (float32 values, as the package crops them)."""
+    cells = {}
+    for x, y, z in np.asarray(points, dtype=np.float32)[:, :3].tolist():
+        if not (grid.x_min <= x < grid.x_max and grid.y_min <= y < grid.y_max and z_min <= z <= z_max):
+            continue
+        ix = min(math.floor((x - grid.x_min) / grid.resolution), grid.nx - 1)
+        iy = min(math.floor((y - grid.y_min) / grid.resolution), grid.ny - 1)
+        cells.setdefault((ix, iy), []).append((x, y, z))
+    return cells
+
+
+def reference_features(cell, pts, grid):
+    """(n, 7) eq.-4 features of every point of one pillar; mean and sigma over all its points."""
+    ix, iy = cell
+    cx = grid.x_min + (ix + 0.5) * grid.resolution
+    cy = grid.y_min + (iy + 0.5) * grid.resolution
+    n = len(pts)
+    mx = sum(p[0] for p in pts) / n
+    my = sum(p[1] for p in pts) / n
+    mz = sum(p[2] for p in pts) / n
+    sigma = math.sqrt(sum((p[2] - mz) ** 2 for p in pts) / n)
+    return np.array([[x - cx, y - cy, z, x - mx, y - my, z - mz, sigma] for x, y, z in pts])
+
+
+def sorted_rows(a):
+    """Rows of a (n, 7) sorted lexicographically, to compare pillars as sets."""
+    a = np.asarray(a, dtype=np.float64)
+    return a[np.lexsort(a.T[::-1])]
+
+
+def off_boundary_cloud(rng, grid, n, z_lo=-1.8, z_hi=1.8, cells=None):
+    """Points (n, 4) at random cells, away from cell edges (float rounding cannot change the cell)."""
+    if cells is None:
+        ix, iy = rng.integers(0, grid.nx, n), rng.integers(0, grid.ny, n)
+    else:
+        pick = rng.integers(0, len(cells), n)
+        ix, iy = np.asarray(cells)[pick].T
+    off = rng.uniform(-0.45, 0.45, (n, 2))
+    x = grid.x_min + (ix + 0.5 + off[:, 0]) * grid.resolution
+    y = grid.y_min + (iy + 0.5 + off[:, 1]) * grid.resolution
+    return np.stack([x, y, rng.uniform(z_lo, z_hi, n), rng.random(n)], 1).astype(np.float32)
+
+
+def assert_matches_reference(pil, points, grid, z_min=-2.0, z_max=2.0, atol=1e-5):
+    """Pillars equal the reference: cells, order, counts; exact sets below M, valid subsets above."""
+    ref = reference_pillars(points, grid, z_min, z_max)
+    cells = sorted(ref, key=lambda c: c[0] * grid.ny + c[1])
+    np.testing.assert_array_equal(pil.coords, np.array(cells, dtype=np.int32).reshape(-1, 2))
+    assert pil.features.shape == (len(cells), M, N_FEATURES) and pil.features.dtype == np.float32
+    assert pil.coords.dtype == np.int32 and pil.counts.dtype == np.int32
+    for p, cell in enumerate(cells):
+        want = reference_features(cell, ref[cell], grid)
+        k = pil.counts[p]
+        assert k == min(len(want), M)
+        got = pil.features[p, :k].astype(np.float64)
+        assert not pil.features[p, k:].any(), "padding must be zero"
+        if len(want) <= M:
+            np.testing.assert_allclose(sorted_rows(got), sorted_rows(want), atol=atol)
+        else:
+            # Every kept row is a distinct real point of the pillar (its first 3 features identify it) ...
+            dist = np.abs(got[:, None, :3] - want[None, :, :3]).max(axis=2)  # (k, n)
+            match = dist.argmin(axis=1)
+            assert (dist[np.arange(k), match] < atol).all()
+            assert len(set(match.tolist())) == k
+            # ... with the mean and sigma features over all points, not only the kept ones.
+            np.testing.assert_allclose(got[:, 3:], want[match, 3:], atol=atol)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Grid
+
+
+def test_grid_centered_12m():
+    grid = Grid.centered(12, 12, 0.15)
+    assert grid.shape == (80, 80) and (grid.nx, grid.ny) == (80, 80)
+    assert grid.x_min == pytest.approx(-6.0) and grid.y_min == pytest.approx(-6.0)
+    assert grid.x_max == pytest.approx(6.0) and grid.resolution == 0.15
+    cx, cy = grid.cell_centers()
+    assert cx.shape == (80,) and cx[0] == pytest.approx(-6.0 + 0.075) and cy[-1] == pytest.approx(6.0 - 0.075)
+
+
+def test_grid_crop_cuts_the_centre():
+    big = Grid.centered(24, 24, 0.15)
+    sub, sx, sy = big.crop(12, 12)
+    assert sub.shape == (80, 80) and (sx, sy) == (slice(40, 120), slice(40, 120))
+    assert big.x_min + sx.start * big.resolution == pytest.approx(sub.x_min)
+    # A cell of the sub-grid is the same cell of the big grid.
+    xy = np.array([[0.01, -2.3], [5.9, 5.9], [-6.0, 0.0]])
+    bix, biy, _ = big.cell_index(xy)
+    six, siy, inside = sub.cell_index(xy)
+    assert inside.all()
+    np.testing.assert_array_equal(bix - sx.start, six)
+    np.testing.assert_array_equal(biy - sy.start, siy)
+    with pytest.raises(ValueError):
+        big.crop(30, 12)
+
+
+def test_cell_index_and_crop_boundaries():
+    grid = Grid.centered(12, 12, 0.15)
+    pts = np.array([
+        [grid.x_min, 0.0, 0.0],  # x == x_min: inside, first cell
+        [grid.x_max, 0.0, 0.0],  # x == x_max: outside
+        [0.0, grid.y_min, 0.0],  # y == y_min: inside
+        [0.0, grid.y_max, 0.0],  # y == y_max: outside
+        [0.0, 0.0, -2.0],  # z == z_min: inside
+        [0.0, 0.0, 2.0],  # z == z_max: inside
+        [0.0, 0.0, 2.01],
+        [0.0, 0.0, -2.01],
+    ], dtype=np.float32)
+    np.testing.assert_array_equal(crop_points(pts, grid, -2.0, 2.0), [1, 0, 1, 0, 1, 1, 0, 0])
+    ix, iy, inside = grid.cell_index(pts[:4])
+    assert ix[0] == 0 and iy[2] == 0 and inside.tolist() == [True, False, True, False]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Pillarization
+
+
+def test_known_features_of_a_hand_made_pillar():
+    grid = Grid(0.0, 0.0, 1.0, 2, 2)
+    pts = np.array([[1.25, 0.25, 0.0], [1.75, 0.25, 1.0], [1.25, 0.75, 2.0], [1.75, 0.75, 3.0],
+                    [0.5, 1.5, -0.5]], dtype=np.float32)
+    pil = pillarize(pts, grid, z_min=-1.0, z_max=4.0)
+    # Cells in linear order ix * ny + iy: (0, 1) = 1 before (1, 0) = 2.
+    np.testing.assert_array_equal(pil.coords, [[0, 1], [1, 0]])
+    np.testing.assert_array_equal(pil.counts, [1, 4])
+    s = math.sqrt(1.25)  # population std of z = 0, 1, 2, 3
+    want = np.array([
+        [-0.25, -0.25, 0.0, -0.25, -0.25, -1.5, s],
+        [0.25, -0.25, 1.0, 0.25, -0.25, -0.5, s],
+        [-0.25, 0.25, 2.0, -0.25, 0.25, 0.5, s],
+        [0.25, 0.25, 3.0, 0.25, 0.25, 1.5, s],
+    ])
+    np.testing.assert_allclose(sorted_rows(pil.features[1, :4]), sorted_rows(want), atol=1e-6)
+    np.testing.assert_allclose(pil.features[0, 0], [0.0, 0.0, -0.5, 0.0, 0.0, 0.0, 0.0], atol=1e-7)
+    assert not pil.features[0, 1:].any() and not pil.features[1, 4:].any()
+    assert pil.occupied.tolist() == [[False, True], [True, False]]
+
+
+def test_boundary_points_in_pillarize():
+    grid = Grid.centered(12, 12, 0.15)
+    below = np.nextafter(np.float32(grid.x_max), np.float32(0))  # largest float32 < x_max: last cell
+    pts = np.array([[grid.x_min, 0.01, 0.0], [grid.x_max, 0.01, 0.0], [below, 0.01, 0.0],
+                    [0.01, grid.y_max, 0.0], [0.01, 0.01, 2.0], [0.01, 0.01, 2.5]], dtype=np.float32)
+    pil = pillarize(pts, grid)
+    assert sorted(map(tuple, pil.coords.tolist())) == [(0, 40), (40, 40), (79, 40)]
+    assert pil.counts.sum() == 3
+    assert_matches_reference(pil, pts, grid)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_matches_reference_below_the_cap(seed):
+    rng = np.random.default_rng(seed)
+    grid = Grid.centered(3.0, 2.4, 0.15)
+    pts = off_boundary_cloud(rng, grid, 1500, z_lo=-2.5, z_hi=2.5)  # z beyond [-2, 2] is cropped
+    far = rng.uniform(-10, 10, (200, 4)).astype(np.float32)  # mostly outside the grid
+    far[:, :2] = np.where(np.abs(far[:, :2]) < 2, far[:, :2] + 4, far[:, :2])
+    cloud = np.concatenate([pts, far])
+    pil = pillarize(cloud, grid, seed=seed)
+    assert pil.counts.max() <= M
+    assert_matches_reference(pil, cloud, grid)
+
+
+def test_matches_reference_with_capped_pillars():
+    rng = np.random.default_rng(7)
+    grid = Grid.centered(3.0, 3.0, 0.15)
+    dense = [(3, 4), (10, 10), (19, 0)]
+    cloud = np.concatenate([off_boundary_cloud(rng, grid, 600), off_boundary_cloud(rng, grid, 400, cells=dense)])
+    pil = pillarize(cloud, grid, seed=3)
+    assert (pil.counts == M).sum() >= 3
+    assert_matches_reference(pil, cloud, grid)
+
+
+def test_other_cap_and_z_range():
+    rng = np.random.default_rng(11)
+    grid = Grid(-1.0, 0.5, 0.2, 7, 9)
+    cloud = np.concatenate([off_boundary_cloud(rng, grid, 300, -1, 1),
+                            off_boundary_cloud(rng, grid, 60, -1, 1, cells=[(6, 8)])])
+    pil = pillarize(cloud, grid, z_min=-0.5, z_max=0.8, max_points=5, seed=4)
+    ref = reference_pillars(cloud, grid, -0.5, 0.8)
+    assert pil.features.shape == (len(ref), 5, N_FEATURES)
+    assert pil.counts.max() == 5 and pil.coords[-1].tolist() == [6, 8]
+    for p, cell in enumerate(map(tuple, pil.coords.tolist())):
+        want = reference_features(cell, ref[cell], grid)
+        k = pil.counts[p]
+        assert k == min(len(want), 5)
+        if len(want) <= 5:
+            np.testing.assert_allclose(sorted_rows(pil.features[p, :k]), sorted_rows(want), atol=1e-5)
+        else:
+            np.testing.assert_allclose(pil.features[p, :k, 6], want[0, 6], atol=1e-5)
+
+
+def test_large_grid_uses_wide_keys():
+    rng = np.random.default_rng(5)
+    grid = Grid.centered(40.0, 40.0, 0.1)  # 400 x 400 = 160000 cells > 2 ** 16
+    cloud = off_boundary_cloud(rng, grid, 2000)
+    cloud = np.concatenate([cloud, off_boundary_cloud(rng, grid, 80, cells=[(399, 399)])])
+    pil = pillarize(cloud, grid)
+    assert pil.coords[-1].tolist() == [399, 399] and pil.counts[-1] == M
+    assert_matches_reference(pil, cloud, grid)
+
+
+def test_pillars_are_ordered_by_linear_index():
+    rng = np.random.default_rng(2)
+    grid = Grid.centered(6.0, 4.5, 0.15)
+    pil = pillarize(off_boundary_cloud(rng, grid, 3000), grid)
+    lin = pil.coords[:, 0].astype(np.int64) * grid.ny + pil.coords[:, 1]
+    assert (np.diff(lin) > 0).all()
+
+
+def test_same_seed_same_subset_other_seed_other_subset():
+    rng = np.random.default_rng(9)
+    grid = Grid.centered(3.0, 3.0, 0.15)
+    cloud = np.concatenate([off_boundary_cloud(rng, grid, 300), off_boundary_cloud(rng, grid, 500, cells=[(5, 5)])])
+    a, b, c = pillarize(cloud, grid, seed=1), pillarize(cloud, grid, seed=1), pillarize(cloud, grid, seed=2)
+    np.testing.assert_array_equal(a.features, b.features)
+    np.testing.assert_array_equal(a.coords, c.coords)
+    np.testing.assert_array_equal(a.counts, c.counts)
+    full = np.flatnonzero(a.counts == M)
+    assert len(full) == 1
+    pa, pc = sorted_rows(a.features[full[0]]), sorted_rows(c.features[full[0]])
+    assert not np.array_equal(pa, pc), "different seeds should pick different subsets"
+    # Uncapped pillars do not depend on the seed (as sets).
+    for p in np.flatnonzero(a.counts < M)[:20]:
+        np.testing.assert_array_equal(sorted_rows(a.features[p]), sorted_rows(c.features[p]))
+    # A Generator works as the seed, and a fresh Generator of the same seed repeats the result.
+    g1 = pillarize(cloud, grid, seed=np.random.default_rng(4))
+    g2 = pillarize(cloud, grid, seed=np.random.default_rng(4))
+    np.testing.assert_array_equal(g1.features, g2.features)
+
+
+def test_subset_is_roughly_uniform():
+    rng = np.random.default_rng(0)
+    grid = Grid(0.0, 0.0, 1.0, 1, 1)
+    n = 64
+    cloud = np.stack([rng.uniform(0.1, 0.9, n), rng.uniform(0.1, 0.9, n), np.arange(n) / 100.0], 1)
+    hits = np.zeros(n)
+    for seed in range(200):
+        kept = pillarize(cloud.astype(np.float32), grid, z_min=-1, z_max=1, seed=seed).features[0, :, 2]
+        hits[np.rint(kept * 100).astype(int)] += 1
+    # Each point is kept with probability M / n = 0.5: 100 of 200 draws, std ~7.
+    assert hits.min() > 60 and hits.max() < 140
+
+
+def test_float64_input_and_non_finite_points():
+    rng = np.random.default_rng(3)
+    grid = Grid.centered(3.0, 3.0, 0.15)
+    cloud = off_boundary_cloud(rng, grid, 500)
+    bad = np.array([[np.nan, 0, 0, 0], [0, np.nan, 0, 0], [0, 0, np.nan, 0], [np.inf, 0, 0, 0],
+                    [-np.inf, 0, 0, 0], [0, -np.inf, 0, 0], [0, 0, np.inf, 0], [-1e30, 1e30, 0, 0]], np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        dirty = pillarize(np.concatenate([bad, cloud, bad]).astype(np.float64), grid)
+    clean = pillarize(cloud, grid)
+    np.testing.assert_array_equal(dirty.coords, clean.coords)
+    np.testing.assert_array_equal(dirty.counts, clean.counts)
+    for p in range(len(clean.counts)):
+        k = clean.counts[p]
+        np.testing.assert_array_equal(sorted_rows(dirty.features[p, :k]), sorted_rows(clean.features[p, :k]))
+
+
+def test_input_is_not_modified_and_extra_columns_are_ignored():
+    rng = np.random.default_rng(8)
+    grid = Grid.centered(3.0, 3.0, 0.15)
+    cloud = off_boundary_cloud(rng, grid, 400)
+    xyz_f = np.asfortranarray(cloud[:, :3])  # its transpose is C-contiguous: must still be copied
+    before = xyz_f.copy()
+    a, b = pillarize(xyz_f, grid), pillarize(cloud, grid)
+    np.testing.assert_array_equal(xyz_f, before)
+    np.testing.assert_array_equal(a.features, b.features)
+
+
+def test_empty_and_fully_cropped_clouds():
+    grid = Grid.centered(3.0, 3.0, 0.15)
+    for pts in (np.zeros((0, 4), np.float32), np.array([[10.0, 0, 0], [0, 0, 5.0]], np.float32)):
+        pil = pillarize(pts, grid)
+        assert pil.features.shape == (0, M, N_FEATURES) and pil.coords.shape == (0, 2)
+        assert pil.counts.shape == (0,) and not pil.occupied.any()
+
+
+def test_single_point_pillars_have_zero_sigma():
+    grid = Grid.centered(3.0, 3.0, 0.15)
+    pts = np.array([[0.01, 0.01, 1.7], [1.0, -1.0, -1.3]], np.float32)
+    pil = pillarize(pts, grid)
+    assert (pil.features[:, 0, 6] == 0).all() and (pil.features[:, 0, 3:6] == 0).all()
+
+
+def test_sort_by_cell_fallback_for_huge_index_spaces():
+    rng = np.random.default_rng(0)
+    key = rng.integers(0, 50, 300).astype(np.uint16)
+    idx = np.arange(1000, 1300)
+    for n_points in (2000, 2**60):  # packed-word path, then the lexsort fallback
+        order, keys = _sort_by_cell(key, idx, 50, n_points, np.random.default_rng(1))
+        assert sorted(order.tolist()) == idx.tolist()
+        assert keys.dtype == np.uint64 and (np.diff(keys.astype(np.int64)) >= 0).all()
+        np.testing.assert_array_equal(keys, key[order - 1000])
+
+
+def test_real_scan_pillars(rellis_scan):
+    bin_path, _ = rellis_scan
+    raw = np.fromfile(bin_path, dtype="<f4").reshape(-1, 4)
+    pts = raw[np.isfinite(raw[:, :3]).all(1) & (raw[:, :3] != 0).any(1)]
+    grid = Grid.centered(12, 12, 0.15)
+    pil = pillarize(pts, grid)
+    keep = crop_points(pts, grid, -2.0, 2.0)
+    ix, iy, _ = grid.cell_index(pts[keep])
+    cells, counts = np.unique(ix * grid.ny + iy, return_counts=True)
+    np.testing.assert_array_equal(pil.coords[:, 0] * grid.ny + pil.coords[:, 1], cells)
+    np.testing.assert_array_equal(pil.counts, np.minimum(counts, M))
+    # The densest pillar: mean and sigma over all of its points.
+    p = int(np.argmax(counts))
+    sel = pts[keep][(ix * grid.ny + iy) == cells[p]].astype(np.float64)
+    f = pil.features[p].astype(np.float64)
+    np.testing.assert_allclose(f[:, 2] - f[:, 5], sel[:, 2].mean(), atol=1e-5)
+    np.testing.assert_allclose(f[:, 6], sel[:, 2].std(), atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Labels and counts
+
+
+def test_project_labels_precedence():
+    grid = Grid(0.0, 0.0, 1.0, 3, 2)
+    pts = np.array([
+        [0.5, 0.5, 0], [0.5, 0.6, 0], [0.5, 0.7, 0],  # cell (0, 0): normal + anomalous + ignored
+        [1.5, 0.5, 0], [1.5, 0.5, 0],  # cell (1, 0): normal + ignored
+        [2.5, 1.5, 0],  # cell (2, 1): ignored only
+        [0.5, 1.5, 0],  # cell (0, 1): anomalous only
+        [5.0, 0.5, 0], [-0.1, 0.5, 0],  # outside
+    ], np.float32)
+    cat = np.array([NORMAL, ANOMALOUS, UNKNOWN, NORMAL, UNKNOWN, UNKNOWN, ANOMALOUS, ANOMALOUS, NORMAL])
+    lab = project_labels(pts, cat, grid)
+    assert lab.shape == (3, 2) and lab.dtype == np.uint8
+    np.testing.assert_array_equal(lab, [[ANOMALOUS, ANOMALOUS], [NORMAL, UNKNOWN], [UNKNOWN, UNKNOWN]])
+
+
+def test_point_counts():
+    grid = Grid(0.0, 0.0, 1.0, 2, 3)
+    pts = np.array([[0.1, 0.1], [0.9, 0.9], [1.5, 2.5], [2.0, 0.5], [0.5, 3.0], [-0.01, 1.0], [1.0, 0.0]])
+    cnt = point_counts(pts, grid)
+    assert cnt.dtype == np.int32 and cnt.shape == (2, 3)
+    np.testing.assert_array_equal(cnt, [[2, 0, 0], [1, 0, 1]])
