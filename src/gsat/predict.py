@@ -1,0 +1,73 @@
+"""Per-scan predictors: a levelled scan -> `LocalMap` layers, for GSAT (torch or ONNX) and the baselines."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gsat.bev import Grid, crop_points, pillarize
+from gsat.mapping import LocalMap, elevation_layer
+
+
+def _layers_from_tau_distance(grid: Grid, tau: np.ndarray, distance: np.ndarray, radius: float,
+                              points: np.ndarray) -> LocalMap:
+    elevation, observed = elevation_layer(points, grid)
+    known = np.isfinite(tau)
+    anomaly = (distance / max(radius, 1e-12)).astype(np.float32)
+    normal = np.where(known, (distance <= radius).astype(np.float32), np.nan).astype(np.float32)
+    return LocalMap(grid, tau.astype(np.float32), np.where(known, anomaly, np.nan).astype(np.float32), normal,
+                    elevation, observed)
+
+
+class GSATPredictor:
+    """GSAT inference on one levelled scan (torch backend): tau head, d / r, d <= r, elevation."""
+
+    name = "gsat"
+
+    def __init__(self, net, center: torch.Tensor, radius: float, grid: Grid, z_range: tuple[float, float] = (-2, 2),
+                 max_points: int = 32, device: str | torch.device = "cpu", empty_unknown: bool = True):
+        self.device = torch.device(device)
+        self.net = net.to(self.device).eval()
+        self.net.nx, self.net.ny = grid.nx, grid.ny  # fully convolutional: any grid of the trained resolution
+        self.center = torch.as_tensor(center, dtype=torch.float32, device=self.device).reshape(-1)
+        self.radius = float(radius)
+        self.grid, self.z_range, self.max_points = grid, z_range, max_points
+        self.empty_unknown = empty_unknown
+
+    @classmethod
+    def from_checkpoint(cls, path: Path, grid: Grid | None = None, device: str | torch.device = "cpu",
+                        z_range: tuple[float, float] | None = None) -> GSATPredictor:
+        """Predictor from a training checkpoint; `grid` defaults to the one it was trained on."""
+        from gsat.config import config_from_dict
+        from gsat.data.dataset import grid_from_dict
+        from gsat.train import load_checkpoint, model_from_checkpoint
+
+        ckpt = load_checkpoint(Path(path))
+        net, sphere = model_from_checkpoint(ckpt, device)
+        cfg = config_from_dict(ckpt["config"], f"{path} config")
+        trained = grid_from_dict(ckpt["grid"])
+        grid = grid or trained
+        if abs(grid.resolution - trained.resolution) > 1e-9:
+            raise ValueError(f"{path}: trained at {trained.resolution} m cells, asked for {grid.resolution} m")
+        return cls(net, sphere.center, float(sphere.radius), grid, z_range or (cfg.grid.z_min, cfg.grid.z_max),
+                   cfg.pillars.max_points, device, cfg.model.empty_cells_unknown)
+
+    def pillars(self, points: np.ndarray):
+        """Pillars of a levelled scan on the predictor's grid."""
+        return pillarize(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0)
+
+    @torch.inference_mode()
+    def predict(self, points: np.ndarray) -> LocalMap:
+        """Layers of one levelled scan (N, >=3)."""
+        p = self.pillars(points)
+        feats = torch.from_numpy(p.features).to(self.device)
+        coords = torch.from_numpy(p.coords.astype(np.int64)).to(self.device)
+        coords = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)  # (P, 3) [0, ix, iy]
+        counts = torch.from_numpy(p.counts.astype(np.int64)).to(self.device)
+        maps = self.net.dense_maps(feats, coords, counts, 1, self.center, self.empty_unknown)
+        tau = maps.tau[0].float().cpu().numpy()
+        dist = maps.distance[0].float().cpu().numpy()
+        inside = points[crop_points(points, self.grid, *self.z_range)]
+        return _layers_from_tau_distance(self.grid, tau, dist, self.radius, inside)
