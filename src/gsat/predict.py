@@ -71,3 +71,57 @@ class GSATPredictor:
         dist = maps.distance[0].float().cpu().numpy()
         inside = points[crop_points(points, self.grid, *self.z_range)]
         return _layers_from_tau_distance(self.grid, tau, dist, self.radius, inside)
+
+
+def _baseline_layers(grid: Grid, trav: np.ndarray, points: np.ndarray, threshold: float = 0.5) -> LocalMap:
+    elevation, observed = elevation_layer(points, grid)
+    known = np.isfinite(trav) & observed
+    trav = np.where(known, trav, np.nan).astype(np.float32)
+    normal = np.where(known, (trav >= threshold).astype(np.float32), np.nan).astype(np.float32)
+    return LocalMap(grid, trav, (1.0 - trav).astype(np.float32), normal, elevation, observed)
+
+
+class DemTravPredictor:
+    """DEM-Trav on the scan's own elevation grid (highest point per cell); unknown where no point fell."""
+
+    name = "dem-trav"
+
+    def __init__(self, grid: Grid, params=None, z_range: tuple[float, float] = (-2, 2), threshold: float = 0.5):
+        from gsat.baselines.dem_trav import dem_trav_preset
+
+        self.grid, self.z_range, self.threshold = grid, z_range, threshold
+        self.params = params or dem_trav_preset("wheeled")
+
+    def predict(self, points: np.ndarray) -> LocalMap:
+        """Layers of one levelled scan (N, >=3)."""
+        from gsat.baselines.dem_trav import dem_trav_predict
+
+        inside = points[crop_points(points, self.grid, *self.z_range)]
+        trav = dem_trav_predict(inside, self.grid, self.params)
+        return _baseline_layers(self.grid, trav, inside, self.threshold)
+
+
+class LestaPredictor:
+    """LeSTA's MLP on the scan's elevation features; probability of traversable."""
+
+    name = "lesta"
+
+    def __init__(self, model, params, grid: Grid, z_range: tuple[float, float] = (-2, 2), threshold: float = 0.5):
+        self.model, self.params, self.grid = model, params, grid
+        self.z_range, self.threshold = z_range, threshold
+
+    @classmethod
+    def from_checkpoint(cls, path: Path, grid: Grid, device: str = "cpu") -> LestaPredictor:
+        """Predictor from a `gsat baseline lesta train` checkpoint."""
+        from gsat.baselines.lesta import load_lesta
+
+        model, params, _ = load_lesta(Path(path), device)
+        return cls(model, params, grid)
+
+    def predict(self, points: np.ndarray) -> LocalMap:
+        """Layers of one levelled scan (N, >=3)."""
+        from gsat.baselines.lesta import lesta_predict
+
+        inside = points[crop_points(points, self.grid, *self.z_range)]
+        trav = lesta_predict(self.model, inside, self.grid, self.params)
+        return _baseline_layers(self.grid, trav, inside, self.threshold)
