@@ -144,3 +144,25 @@ class FusedMap:
         return LocalMap(self.grid, trav.reshape(self.grid.shape), mean("anomaly"), mean("normal"),
                         mean("elevation"), seen.reshape(self.grid.shape))
 
+
+
+def map_frames(frames, predictor, world: Grid | None = None, on_scan=None, progress: bool = False,
+               total: int | None = None) -> FusedMap | None:
+    """Run a predictor over frames (sensor-frame scans with poses), streaming; returns the fused world map.
+
+    `predictor.predict(levelled points) -> LocalMap`; `on_scan(frame, local_map)` is called for every scan
+    (writers stream their outputs there, so memory stays flat in the length of the sequence). Without a
+    world grid no global map is fused.
+    """
+    from tqdm import tqdm
+
+    from gsat.supervision import level_points
+
+    fused = FusedMap(world) if world is not None else None
+    for frame in tqdm(frames, total=total, desc="map", unit="scan", disable=None if progress else True):
+        local = predictor.predict(level_points(frame.points, frame.pose))
+        if fused is not None:
+            fused.add(local, frame.pose)
+        if on_scan is not None:
+            on_scan(frame, local)
+    return fused
