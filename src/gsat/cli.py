@@ -20,6 +20,9 @@ examples:
   gsat simulate --preset trail --platform wheeled --seed 1 --frames 300 --sequence 00 --out sim/
   gsat convert run1.bag --out data/ --cloud-topic /ouster/points --odom-topic /odom --cmd-topic /cmd_vel
   gsat prepare data/ --seqs 00,03 --out cache/
+  gsat train --data sim/ --train-seqs 00,01 --val-seqs 02 --out runs/gsat --epochs 100
+  gsat evaluate --checkpoint runs/gsat/best.pt --data sim/ --seqs 03 --json eval.json
+  gsat ablate --study loss --seeds 3 --data sim/ --train-seqs 00,01 --val-seqs 02 --eval-seqs 03 --out abl/
 every command takes --config FILE and --set section.key=value (e.g. --set train.epochs=5).
 """
 
@@ -164,6 +167,51 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_train(args) -> int:
+    """Train GSAT into a run directory (config.yaml, metrics.jsonl, last.pt, best.pt, curves.png)."""
+    import os
+
+    from gsat.evaluate import json_ready
+    from gsat.train import train
+
+    summary = train(Path(args.data), _seqs(args.train_seqs), _seqs(args.val_seqs or ""), Path(args.out),
+                    _config(args), device=args.device, seed=args.seed, resume=args.resume, epochs=args.epochs)
+    if os.environ.get("RANK", "0") == "0" and summary["completed"]:
+        from gsat.viz.training import plot_training_curves
+
+        plot_training_curves(Path(args.out) / "metrics.jsonl", Path(args.out) / "curves.png", title=str(args.out))
+    print(json.dumps(json_ready(summary), indent=2, default=float))
+    flat = {k: v for k, v in summary.items() if not isinstance(v, dict)}
+    flat |= {f"best_{k}": v for k, v in summary["best"].items()} | summary["last"]
+    _write_json(args.json, json_ready(flat))
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    """Precision / recall / F1 / AUROC of a checkpoint against semantic labels or the simulator's GT."""
+    from gsat.evaluate import evaluate, json_ready
+
+    result = evaluate(Path(args.checkpoint), Path(args.data), _seqs(args.seqs), overrides=args.set, gt=args.gt,
+                      json=args.json, cache=args.cache, device=args.device, platform=args.platform,
+                      world=args.world, config_path=args.config)
+    print(json.dumps(json_ready(result), indent=2, default=float))
+    return 0
+
+
+def cmd_ablate(args) -> int:
+    """Train and evaluate every configuration of Table I (loss) or Table II (augment) over several seeds."""
+    from gsat.ablate import ablate
+    from gsat.evaluate import json_ready
+
+    summary = ablate(args.study, args.seeds, Path(args.data), _seqs(args.train_seqs), _seqs(args.val_seqs),
+                     _seqs(args.eval_seqs), Path(args.out), _config(args), epochs=args.epochs, device=args.device,
+                     gt=args.gt)
+    print(Path(summary["files"]["md"]).read_text())
+    _write_json(args.json, json_ready({f"{r['config']}_{k}": v for r in summary["configs"] for k, v in r.items()
+                                       if k.endswith(("_mean", "_std"))}))
+    return 0
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -239,6 +287,54 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                    help="override a world/platform parameter, e.g. terrain.hill_amplitude=3")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("train", help="train GSAT on prepared (or folder) sequences",
+                       epilog="example: gsat train --data sim/ --train-seqs 00,01 --val-seqs 02 --out runs/a "
+                              "--epochs 100   (multi-GPU: torchrun --nproc_per_node 4 -m gsat.cli train ...)")
+    p.add_argument("--data", required=True,
+                   help="sample cache (`gsat prepare`) or folder dataset (prepared into OUT/cache)")
+    p.add_argument("--train-seqs", required=True, help="comma-separated training sequences")
+    p.add_argument("--val-seqs", default="", help="comma-separated validation sequences (best.pt is chosen on them)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--epochs", type=int, help="number of epochs (default train.epochs = 100)")
+    p.add_argument("--device", help="auto | cpu | cuda | cuda:N (default train.device)")
+    p.add_argument("--seed", type=int, help="run seed (default train.seed)")
+    p.add_argument("--resume", action="store_true", help="continue OUT/last.pt (same result as an uninterrupted run)")
+    p.add_argument("--json", help="write the final epoch's metrics here")
+    _common(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="precision/recall/F1/AUROC of a checkpoint (paper Sec. V-A)",
+                       epilog="example: gsat evaluate --checkpoint runs/a/best.pt --data sim/ --seqs 03 --json e.json")
+    p.add_argument("--checkpoint", required=True, help="RUN/best.pt or RUN/last.pt")
+    p.add_argument("--data", required=True, help="sample cache or folder dataset")
+    p.add_argument("--seqs", required=True, help="comma-separated evaluation sequences")
+    p.add_argument("--gt", choices=["semantic", "platform"], default="semantic",
+                   help="semantic labels (hypersphere d <= r) or the simulator's platform raster (tau >= 0.5)")
+    p.add_argument("--platform", help="gt_<platform> raster of world.npz for --gt platform (default: the recorded one)")
+    p.add_argument("--world", help="world.npz for --gt platform (default: beside the sequence)")
+    p.add_argument("--cache", help="where a folder dataset is prepared (default: beside the checkpoint)")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--json", help="write the metrics here (flat JSON)")
+    _common(p)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("ablate", help="the paper's ablations (Table I: loss, Table II: augment)",
+                       epilog="example: gsat ablate --study augment --seeds 3 --data sim/ --train-seqs 00,01 "
+                              "--val-seqs 02 --eval-seqs 03 --out abl/ --epochs 30")
+    p.add_argument("--study", choices=["loss", "augment"], required=True)
+    p.add_argument("--seeds", type=int, default=3, help="seeds per configuration (train.seed, +1, ...)")
+    p.add_argument("--data", required=True, help="sample cache or folder dataset (prepared into OUT/cache)")
+    p.add_argument("--train-seqs", required=True)
+    p.add_argument("--val-seqs", required=True)
+    p.add_argument("--eval-seqs", required=True)
+    p.add_argument("--out", required=True, help="output folder (runs, ablation_<study>.md/.json/.png)")
+    p.add_argument("--epochs", type=int, help="epochs per run (default train.epochs)")
+    p.add_argument("--device", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--gt", choices=["semantic", "platform"], default="semantic")
+    p.add_argument("--json", help="write mean/std per configuration here (flat JSON)")
+    _common(p)
+    p.set_defaults(func=cmd_ablate)
 
     p = sub.add_parser("demo", help="run the pipeline on built-in data (what `make demo` runs)")
     p.add_argument("--out", default="demo-out", help="output folder")

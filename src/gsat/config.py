@@ -83,6 +83,7 @@ class HypersphereConfig:
 
     center_every: int = 5  # k [epochs]
     radius_momentum: float = 0.5  # epsilon
+    calibrate_bn: bool = True  # BN running statistics from one pass over the data before the epoch-0 centre
 
 
 @dataclass
@@ -109,7 +110,8 @@ class TrainConfig:
     batch_size: int = 12
     epochs: int = 100
     seed: int = 0
-    workers: int = 2
+    workers: int = -1  # DataLoader workers per loader (-1 = auto: half the cores, 1 to 8)
+    threads: int = 0  # torch intra-op threads of training (0 = auto: on CPU the cores the workers leave free)
     amp: bool = True  # used on CUDA only
     device: str = "auto"  # auto | cpu | cuda | cuda:N
 

@@ -1,0 +1,200 @@
+"""Training: loss goes down, run directory contract, checkpoints, exact resume, two-process DDP on gloo."""
+
+import copy
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from gsat.batching import cell_values, collate_items
+from gsat.config import Config, ConfigError, config_to_dict, dump_yaml
+from gsat.data.dataset import SampleDataset, ensure_cache, model_grid, sample_params, synthetic_drive
+from gsat.data.frame import DataError
+from gsat.hypersphere import Hypersphere
+from gsat.losses import loss_params
+from gsat.model import build_model
+from gsat.train import (
+    DistInfo,
+    forward_loss,
+    hypersphere_pass,
+    load_checkpoint,
+    make_loader,
+    model_from_checkpoint,
+    read_metrics,
+    resolve_device,
+    train,
+)
+
+
+def tiny_cfg(workers=0, **train):
+    """6 m x 6 m grid (40 x 40 cells), batch 4, one intra-op thread: a training epoch takes a fraction of a second."""
+    cfg = Config()
+    cfg.grid.length_x = cfg.grid.length_y = 6.0
+    cfg.evaluation.length_x = cfg.evaluation.length_y = 6.0
+    cfg.train.batch_size, cfg.train.workers, cfg.train.threads = 4, workers, 1
+    cfg.hypersphere.center_every = 2  # a centre update inside the resumed part too
+    for k, v in train.items():
+        setattr(cfg.train, k, v)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """A tiny prepared dataset: 12 training scans (flat ground, boxes, straight drive) and 6 validation scans."""
+    root = tmp_path_factory.mktemp("train")
+    synthetic_drive(root / "data", "00", frames=12, points=2000, extent=5.0, seed=0)
+    synthetic_drive(root / "data", "01", frames=6, points=2000, extent=5.0, seed=1, heading=0.5)
+    return ensure_cache(root / "data", ["00", "01"], root / "cache", tiny_cfg(), progress=False)
+
+
+def _same_weights(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _objective(net, loader, sphere, cfg) -> float:
+    """Mean joint loss over a loader as training computes it (train mode: BN batch statistics), same dropout."""
+    net = copy.deepcopy(net).train()
+    torch.manual_seed(0)
+    with torch.no_grad():
+        losses = [forward_loss(net, b, sphere, loss_params(cfg.loss))[1].total.item() for b in loader]
+    return float(np.mean(losses))
+
+
+def test_one_epoch_lowers_the_loss(cache, tmp_path):
+    cfg = tiny_cfg()
+    train(cache, ["00"], ["00"], tmp_path / "run", cfg, device="cpu", epochs=1, progress=False)
+    net, sphere = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))  # + epoch 0's sphere
+    grid = model_grid(cfg)
+    plain = SampleDataset(cache, ["00"], sample_params(cfg, grid, train=False, labels=False))
+    loader = make_loader(plain, range(12), 4, 0, torch.device("cpu"))
+    torch.manual_seed(cfg.train.seed)
+    initial = build_model(cfg.model, grid.nx, grid.ny)  # the weights training started from
+    before, after = _objective(initial, loader, sphere, cfg), _objective(net, loader, sphere, cfg)
+    assert after < 0.95 * before, (before, after)
+
+
+def test_run_directory_and_checkpoint_contents(cache, tmp_path):
+    cfg = tiny_cfg()
+    run = tmp_path / "run"
+    summary = train(cache, ["00"], ["01"], run, cfg, device="cpu", epochs=2, seed=7, progress=False)
+    assert summary["completed"] == 2 and torch.get_num_threads() >= 1
+    cfg.train.seed, cfg.train.epochs, cfg.train.device = 7, 2, "cpu"
+    assert (run / "config.yaml").read_text() == dump_yaml(cfg)  # the exact config
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [0, 1]
+    for key in ("train_loss", "train_anom", "train_recon", "train_reg", "radius", "train_frac_normal",
+                "train_frac_anomalous", "val_loss", "val_precision", "val_recall", "val_f1", "val_auroc", "val_cells"):
+        assert all(np.isfinite(r[key]) for r in rows), key
+    assert rows[0]["center_updated"] and not rows[1]["center_updated"]
+    ckpt = load_checkpoint(run / "last.pt")
+    for key in ("model", "optimizer", "scheduler", "epoch", "hypersphere", "center", "radius", "rng", "config",
+                "version", "grid"):
+        assert key in ckpt, key
+    assert ckpt["epoch"] == 1 and ckpt["config"] == config_to_dict(cfg)
+    assert ckpt["grid"]["nx"] == 40 and ckpt["center"].shape == (8,) and ckpt["radius"] == rows[1]["radius"]
+    assert torch.equal(ckpt["hypersphere"]["center"], ckpt["center"])
+    assert (run / "best.pt").is_file() and load_checkpoint(run / "best.pt")["best"]["metric"] == "val_f1"
+    assert yaml.safe_load((run / "config.yaml").read_text())["train"]["seed"] == 7
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_resume_gives_the_weights_of_an_uninterrupted_run(cache, tmp_path, workers):
+    cfg = tiny_cfg(workers)
+    train(cache, ["00"], ["01"], tmp_path / "straight", cfg, device="cpu", epochs=3, progress=False)
+    killed = tmp_path / "killed"
+    train(cache, ["00"], ["01"], killed, tiny_cfg(workers), device="cpu", epochs=2, progress=False)
+    with open(killed / "metrics.jsonl", "a") as fh:  # killed after logging epoch 2, before its checkpoint
+        fh.write(json.dumps({"epoch": 2, "train_loss": -1.0}) + "\n")
+    train(cache, ["00"], ["01"], killed, tiny_cfg(workers), device="cpu", epochs=3, resume=True, progress=False)
+    a, b = load_checkpoint(tmp_path / "straight" / "last.pt"), load_checkpoint(killed / "last.pt")
+    assert _same_weights(a["model"], b["model"])
+    assert a["radius"] == b["radius"] and torch.equal(a["center"], b["center"])
+    assert [r["epoch"] for r in read_metrics(killed)] == [0, 1, 2]
+    assert read_metrics(killed)[2]["train_loss"] == read_metrics(tmp_path / "straight")[2]["train_loss"]
+
+
+def test_workers_do_not_change_the_result(cache, tmp_path):
+    train(cache, ["00"], [], tmp_path / "w0", tiny_cfg(0), device="cpu", epochs=1, progress=False)
+    train(cache, ["00"], [], tmp_path / "w2", tiny_cfg(2), device="cpu", epochs=1, progress=False)
+    a, b = load_checkpoint(tmp_path / "w0" / "last.pt"), load_checkpoint(tmp_path / "w2" / "last.pt")
+    assert _same_weights(a["model"], b["model"]) and a["best"]["metric"] == "train_loss"
+
+
+def test_hypersphere_pass_uses_the_mean_positive_latent(cache):
+    cfg = tiny_cfg()
+    grid = model_grid(cfg)
+    ds = SampleDataset(cache, ["00"], sample_params(cfg, grid, train=False, labels=False))
+    loader = make_loader(ds, range(len(ds)), 4, 0, torch.device("cpu"))
+    torch.manual_seed(0)
+    net = build_model(cfg.model, grid.nx, grid.ny).eval()
+    sphere = Hypersphere(8, center_every=5, momentum=0.5)
+    assert hypersphere_pass(net, loader, sphere, 0, False, torch.device("cpu"), DistInfo())
+    with torch.no_grad():
+        zs = []
+        for i in range(len(ds)):  # by hand, one sample at a time
+            b = collate_items([ds[i]])
+            out = net(b.features, b.coords, b.counts, 1)
+            zs.append(out.latent[cell_values(b.supervision, out.cells) >= 0])
+        z = torch.cat(zs).double()
+    np.testing.assert_allclose(sphere.center.numpy(), z.mean(0).numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(sphere.radius, (z - z.mean(0)).norm(dim=1).mean().item(), rtol=1e-5)
+    r0 = sphere.radius
+    assert not hypersphere_pass(net, loader, sphere, 1, False, torch.device("cpu"), DistInfo())  # no new centre
+    np.testing.assert_allclose(sphere.radius, r0, rtol=1e-6)  # EMA of an unchanged mean distance
+
+
+def test_device_errors_are_clear():
+    assert resolve_device("cpu").type == "cpu" and resolve_device("auto").type in ("cpu", "cuda")
+    with pytest.raises(ConfigError, match="expected auto, cpu"):
+        resolve_device("tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="CUDA is not available"):
+            resolve_device("cuda:0")
+
+
+def test_resume_without_checkpoint_starts_afresh_and_bad_checkpoints_are_named(cache, tmp_path):
+    run = tmp_path / "fresh"
+    summary = train(cache, ["00"], [], run, tiny_cfg(), device="cpu", epochs=1, resume=True, progress=False)
+    assert summary["completed"] == 1 and load_checkpoint(run / "last.pt")["epoch"] == 0
+    (run / "last.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(DataError, match="last.pt"):
+        train(cache, ["00"], [], run, tiny_cfg(), device="cpu", epochs=2, resume=True, progress=False)
+    with pytest.raises(FileNotFoundError, match="none.pt"):
+        load_checkpoint(tmp_path / "none.pt")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_ddp_on_gloo_matches_the_single_process_hypersphere(cache, tmp_path):
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), "-m", "gsat.cli", "train", "--data", str(cache), "--train-seqs", "00",
+           "--val-seqs", "01", "--out", str(run), "--epochs", "1", "--device", "cpu",
+           "--set", "grid.length_x=6", "--set", "grid.length_y=6", "--set", "train.batch_size=4",
+           "--set", "train.workers=0", "--set", "train.threads=1", "--set", "evaluation.length_x=6",
+           "--set", "evaluation.length_y=6", "--set", "hypersphere.calibrate_bn=false"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (row,) = read_metrics(run)
+    assert row["train_samples"] == 12  # 6 per rank, summed over ranks
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["world_size"] == 2
+    # The epoch-0 hypersphere comes from the initial weights: reduced over both shards it equals one process's.
+    # (BN calibration off: its running averages depend on how the samples are split into batches)
+    cfg = tiny_cfg()
+    cfg.hypersphere.calibrate_bn = False
+    train(cache, ["00"], ["01"], tmp_path / "single", cfg, device="cpu", epochs=1, progress=False)
+    a, b = load_checkpoint(run / "last.pt"), load_checkpoint(tmp_path / "single" / "last.pt")
+    np.testing.assert_allclose(a["center"].numpy(), b["center"].numpy(), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(a["radius"], b["radius"], rtol=1e-5)
