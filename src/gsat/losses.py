@@ -72,10 +72,10 @@ class LossBreakdown:
     def as_floats(self) -> dict[str, float]:
         """Flat dict of plain numbers for logging (metrics.jsonl, progress bars)."""
         return {
-            "loss": float(self.total),
-            "anom": float(self.anom),
-            "recon": float(self.recon),
-            "reg": float(self.reg),
+            "loss": float(self.total.detach()),
+            "anom": float(self.anom.detach()),
+            "recon": float(self.recon.detach()),
+            "reg": float(self.reg.detach()),
             "n_pos": self.n_pos,
             "n_normal": self.n_normal,
             "n_anom": self.n_anom,

@@ -125,3 +125,52 @@ class LestaPredictor:
         inside = points[crop_points(points, self.grid, *self.z_range)]
         trav = lesta_predict(self.model, inside, self.grid, self.params)
         return _baseline_layers(self.grid, trav, inside, self.threshold)
+
+
+class OnnxPredictor:
+    """GSAT inference through onnxruntime on a `gsat export` model; the same LocalMap as GSATPredictor.
+
+    Grid, hypersphere radius, z range and M come from the model's metadata_props (the centre is inside
+    the graph). `threads`: onnxruntime intra-op threads (default 1: on a 2-core robot computer the second
+    core stays free for the driver/ROS, and spinning thread pools stall when it is busy).
+    """
+
+    name = "gsat-onnx"
+
+    def __init__(self, onnx_path: str | Path, threads: int = 1):
+        from gsat.export import decode_metadata, onnx_session
+
+        self.path = Path(onnx_path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"{self.path}: no ONNX model (write one with `gsat export`)")
+        self.session = onnx_session(self.path, threads)
+        meta = decode_metadata(self.session.get_modelmeta().custom_metadata_map)
+        self.metadata = meta
+        self.grid = Grid(float(meta["x_min"]), float(meta["y_min"]), float(meta["resolution"]), int(meta["nx"]),
+                         int(meta["ny"]))
+        self.center = np.asarray(meta["center"], dtype=np.float32)  # (L,)
+        self.radius = float(meta["radius"])
+        self.z_range = (float(meta["z_min"]), float(meta["z_max"]))
+        self.max_points = int(meta["max_points"])
+        self.empty_unknown = bool(meta.get("empty_unknown", True))
+
+    def pillars(self, points: np.ndarray):
+        """Pillars of a levelled scan on the model's grid (same seed as GSATPredictor)."""
+        return pillarize(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0)
+
+    def run(self, pillars) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Raw outputs tau (nx, ny), distance (nx, ny), latent (nx, ny, L) of one scan's pillars."""
+        if len(pillars.counts) == 0:  # nothing to run: every cell unknown
+            shape = self.grid.shape
+            return (np.full(shape, np.nan, np.float32), np.full(shape, np.nan, np.float32),
+                    np.full((*shape, len(self.center)), np.nan, np.float32))
+        feeds = {"features": pillars.features, "coords": pillars.coords.astype(np.int64),
+                 "counts": pillars.counts.astype(np.int64)}
+        tau, dist, latent = self.session.run(["tau", "distance", "latent"], feeds)
+        return tau, dist, latent
+
+    def predict(self, points: np.ndarray) -> LocalMap:
+        """Layers of one levelled scan (N, >=3)."""
+        tau, dist, _ = self.run(self.pillars(points))
+        inside = points[crop_points(points, self.grid, *self.z_range)]
+        return _layers_from_tau_distance(self.grid, tau, dist, self.radius, inside)

@@ -170,6 +170,43 @@ def legged_defaults() -> PlatformConfig:
     )
 
 
+def husky_defaults() -> PlatformConfig:
+    """Clearpath Husky-like skid-steer (0.99 m x 0.67 m, OS1-64 on top): 0.15 m steps, pushes through low bushes.
+
+    Not one of the world's built-in platforms (`PLATFORMS`): the navigation benchmark (gsat.sim.nav,
+    gsat.navigate) builds its `PlatformModel` from this section, and records its training drives by
+    giving these values to the `legged` section (the operator that walks through low bushes).
+    """
+    return PlatformConfig(
+        length=0.99,
+        width=0.67,
+        radius=0.6,
+        mount_x=0.0,
+        mount_height=0.75,
+        mount_pitch_deg=0.0,
+        nominal_speed=1.0,
+        slope_free_deg=8.0,
+        slope_stop_deg=32.0,
+        max_slope_deg=27.0,
+        downhill_factor=0.5,
+        side_slip=0.6,
+        roughness_scale=0.06,
+        max_step=0.15,
+        step_loss=0.6,
+        grass_drag=0.5,
+        bush_drag=1.0,
+        max_veg_height=0.6,
+        mud_efficiency=0.6,
+        puddle_efficiency=0.85,
+        noise_v=0.03,
+        noise_w=0.03,
+        gait_amplitude=0.0,
+        body_levelling=0.0,
+        off_trail_cost=1.5,
+        bush_cost=0.5,
+    )
+
+
 @dataclass
 class DriveConfig:
     """Human-like operator, route bias, SLAM-like drift."""
