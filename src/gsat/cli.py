@@ -8,6 +8,8 @@ import logging
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from gsat import __version__
 
 log = logging.getLogger("gsat")
@@ -188,13 +190,53 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    """Precision / recall / F1 / AUROC of a checkpoint against semantic labels or the simulator's GT."""
+    """Precision / recall / F1 / AUROC of a method against semantic labels or the simulator's GT."""
     from gsat.evaluate import evaluate, json_ready
 
-    result = evaluate(Path(args.checkpoint), Path(args.data), _seqs(args.seqs), overrides=args.set, gt=args.gt,
-                      json=args.json, cache=args.cache, device=args.device, platform=args.platform,
-                      world=args.world, config_path=args.config)
+    if args.method == "gsat":
+        result = evaluate(Path(args.checkpoint), Path(args.data), _seqs(args.seqs), overrides=args.set, gt=args.gt,
+                          json=args.json, cache=args.cache, device=args.device, platform=args.platform,
+                          world=args.world, config_path=args.config)
+    else:
+        from gsat.compare import evaluate_method
+
+        result = evaluate_method(args.method, Path(args.data), _seqs(args.seqs), _config(args), gt=args.gt,
+                                 checkpoint=Path(args.checkpoint) if args.checkpoint else None,
+                                 cache=Path(args.cache) if args.cache else None, platform=args.platform,
+                                 preset=args.preset, json=Path(args.json) if args.json else None)
     print(json.dumps(json_ready(result), indent=2, default=float))
+    return 0
+
+
+def cmd_baseline_dem_trav(args) -> int:
+    """DEM-Trav layers of an elevation layer read from a grid_map GridMap bag."""
+    from gsat.baselines.dem_trav import dem_trav_from_bag, dem_trav_preset, params_with_overrides
+
+    params = params_with_overrides(dem_trav_preset(args.preset), args.set)
+    layers = dem_trav_from_bag(Path(args.grid_map_bag), layer=args.layer, params=params, out=Path(args.out),
+                               topic=args.topic)
+    finite = {k: int(np.isfinite(v).sum()) for k, v in layers.items() if hasattr(v, "shape")}
+    print(json.dumps({"out": args.out, "preset": args.preset, "finite_cells": finite}, indent=2))
+    return 0
+
+
+def cmd_baseline_lesta_train(args) -> int:
+    """Train LeSTA (risk-aware self-training) on the same datasets as `gsat train`."""
+    from gsat.baselines.lesta import lesta_preset, samples_from_cache, save_lesta, train_lesta
+    from gsat.bev import Grid
+    from gsat.data.dataset import ensure_cache
+
+    cfg = _config(args)
+    seqs = _seqs(args.train_seqs)
+    out = Path(args.out)
+    cache = ensure_cache(Path(args.data), seqs, Path(args.cache) if args.cache else out.parent / "cache", cfg)
+    grid = Grid.centered(cfg.grid.length_x, cfg.grid.length_y, cfg.grid.resolution)
+    params = lesta_preset(args.preset)
+    state, history = train_lesta(samples_from_cache(cache, seqs), grid, params, seed=args.seed)
+    save_lesta(out, state, params, history, {"train_seqs": seqs, "data": str(args.data)})
+    print(f"LeSTA checkpoint written to {out}")
+    _write_json(args.json, {"out": str(out), "rounds": len(history.get("rounds", [])) if isinstance(history, dict)
+                            else 0})
     return 0
 
 
@@ -306,7 +348,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="precision/recall/F1/AUROC of a checkpoint (paper Sec. V-A)",
                        epilog="example: gsat evaluate --checkpoint runs/a/best.pt --data sim/ --seqs 03 --json e.json")
-    p.add_argument("--checkpoint", required=True, help="RUN/best.pt or RUN/last.pt")
+    p.add_argument("--method", choices=["gsat", "dem-trav", "lesta"], default="gsat",
+                   help="which method to score; all are scored on the same labelled cells")
+    p.add_argument("--checkpoint", help="GSAT RUN/best.pt, or the LeSTA checkpoint for --method lesta")
+    p.add_argument("--preset", help="DEM-Trav thresholds: wheeled | legged | husky | eth (default: --platform)")
     p.add_argument("--data", required=True, help="sample cache or folder dataset")
     p.add_argument("--seqs", required=True, help="comma-separated evaluation sequences")
     p.add_argument("--gt", choices=["semantic", "platform"], default="semantic",
@@ -318,6 +363,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the metrics here (flat JSON)")
     _common(p)
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("baseline", help="the baselines: DEM-Trav (rule-based) and LeSTA (self-training)")
+    bsub = p.add_subparsers(dest="baseline", metavar="METHOD")
+    b = bsub.add_parser("dem-trav", help="ETH's filter chain on a GridMap bag's elevation layer",
+                        epilog="example: gsat baseline dem-trav --grid-map-bag elevation_map.bag --layer elevation "
+                               "--out trav.npz --preset eth")
+    b.add_argument("--grid-map-bag", required=True, help="ROS 1/2 bag with grid_map_msgs/GridMap")
+    b.add_argument("--layer", default="elevation")
+    b.add_argument("--topic", help="GridMap topic (default: the only one)")
+    b.add_argument("--preset", default="eth", choices=["eth", "legged", "wheeled", "husky"],
+                   help="thresholds: eth = the published chain; paper's platform presets")
+    b.add_argument("--out", required=True, help="npz with the four traversability layers in the bag's grid")
+    b.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], help="override a DEM-Trav parameter")
+    b.set_defaults(func=cmd_baseline_dem_trav)
+    b = bsub.add_parser("lesta", help="LeSTA")
+    lsub = b.add_subparsers(dest="action", metavar="ACTION")
+    t = lsub.add_parser("train", help="train LeSTA on cached/folder sequences",
+                        epilog="example: gsat baseline lesta train --data sim/ --train-seqs 00,01 --out runs/lesta.pt")
+    t.add_argument("--data", required=True)
+    t.add_argument("--train-seqs", required=True)
+    t.add_argument("--out", required=True, help="checkpoint file")
+    t.add_argument("--cache", help="where a folder dataset is prepared (default: beside --out)")
+    t.add_argument("--preset", default="paper", help="paper | wheeled | husky | legged")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--json")
+    _common(t)
+    t.set_defaults(func=cmd_baseline_lesta_train)
 
     p = sub.add_parser("ablate", help="the paper's ablations (Table I: loss, Table II: augment)",
                        epilog="example: gsat ablate --study augment --seeds 3 --data sim/ --train-seqs 00,01 "
