@@ -65,5 +65,5 @@ def test_inspect_real_scan(rellis_scan, tmp_path, capsys):
 
 
 def test_demo_inspects_scan(rellis_scan, tmp_path):
-    assert main(["demo", "--out", str(tmp_path / "demo")]) == 0
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--inspect-only"]) == 0
     assert (tmp_path / "demo" / "scan_bev.png").is_file()

@@ -162,7 +162,8 @@ def cmd_demo(args) -> int:
     """Run the demonstration pipeline on built-in data and say where its outputs are."""
     from gsat.demo import run_demo
 
-    result = run_demo(Path(args.out), scan=Path(args.scan) if args.scan else None, config=_config(args))
+    result = run_demo(Path(args.out), scan=Path(args.scan) if args.scan else None, config=_config(args),
+                      full=not args.inspect_only)
     print(f"demo outputs in {result['out']}")
     for key, value in result.get("files", {}).items():
         print(f"  {key}: {value}")
@@ -411,6 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="run the pipeline on built-in data (what `make demo` runs)")
     p.add_argument("--out", default="demo-out", help="output folder")
     p.add_argument("--scan", help="a .bin scan to inspect instead of the bundled RELLIS-3D fixture")
+    p.add_argument("--inspect-only", action="store_true", help="only the first stage: inspect the real scan")
     _common(p)
     p.set_defaults(func=cmd_demo)
     return parser

@@ -174,3 +174,32 @@ class OnnxPredictor:
         tau, dist, _ = self.run(self.pillars(points))
         inside = points[crop_points(points, self.grid, *self.z_range)]
         return _layers_from_tau_distance(self.grid, tau, dist, self.radius, inside)
+
+
+def collect_latents(checkpoint: Path, cache: Path, seqs: list[str], max_samples: int = 40):
+    """Latents (N, L) of labelled occupied cells, their BEV labels (N,), the centre (L,) and the radius."""
+    from gsat.data.frame import DataError
+    from gsat.data.samples import list_cached, load_sample_arrays
+
+    pred = GSATPredictor.from_checkpoint(checkpoint)
+    files = list_cached(cache, seqs)
+    step = max(1, len(files) // max_samples)
+    lat, lab = [], []
+    for path in files[::step]:
+        arr = load_sample_arrays(path)
+        if "bev_labels" not in arr:
+            raise DataError(f"{path}: no BEV labels to colour the latent space by")
+        p = pred.pillars(arr["points"])
+        coords = torch.from_numpy(p.coords.astype(np.int64))
+        coords = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
+        with torch.inference_mode():
+            counts = torch.from_numpy(p.counts.astype(np.int64))
+            maps = pred.net.dense_maps(torch.from_numpy(p.features), coords, counts, 1, pred.center, True)
+        z = maps.latent[0].numpy()  # (nx, ny, L)
+        labels = arr["bev_labels"]
+        keep = (labels > 0) & np.isfinite(z).all(axis=-1)
+        lat.append(z[keep])
+        lab.append(labels[keep])
+    if not lat:
+        raise DataError(f"{cache}: no samples in {seqs}")
+    return np.concatenate(lat), np.concatenate(lab), pred.center.numpy(), pred.radius
