@@ -1,10 +1,10 @@
 """Side-by-side scoring of GSAT, DEM-Trav and LeSTA on exactly the same cells (`evaluate --method`, `compare`).
 
 Every method predicts `LocalMap` layers on the evaluation grid (12 m x 12 m at 0.15 m by default) from the
-same cached, levelled scans. The scored cells are the labelled cells of the evaluation grid (semantic labels
-or the simulator's platform raster), whatever a method predicts there: a cell a method leaves unknown counts
-as "not traversable" for it, so no method can improve its score by abstaining. GSAT through `gsat.evaluate`
-scores the occupied labelled cells, which are the same cells (a semantic label needs a point in the cell).
+same cached, levelled scans. The scored cells are the labelled cells of the evaluation grid that hold points
+(semantic labels, or the simulator's platform raster), whatever a method predicts there: a cell a method leaves
+unknown counts as "not traversable" for it, so no method can improve its score by abstaining. GSAT through
+`gsat.evaluate` scores the occupied labelled cells, which are the same cells.
 """
 
 from __future__ import annotations
@@ -16,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gsat.bev import Grid, crop_points, project_labels
+from gsat.bev import Grid, crop_points, point_counts, project_labels
 from gsat.config import Config
 from gsat.data.frame import DataError
+from gsat.data.ontology import UNKNOWN
 from gsat.metrics import BinaryAccumulator
 
 log = logging.getLogger(__name__)
@@ -79,6 +80,8 @@ def evaluate_predictor(predictor, data: Path, seqs: Sequence[str], cfg: Config, 
         else:
             t = truths[path.parent.name]
             truth = platform_labels(t.raster, t.origin, t.resolution, t.poses[sample.index], grid, ev.tau_threshold)
+            inside = crop_points(pts, grid, cfg.grid.z_min, cfg.grid.z_max)
+            truth[point_counts(pts[inside], grid) == 0] = UNKNOWN  # cells without points are not scored
         layers = predictor.predict(pts)
         if gt == "semantic":
             pred = np.nan_to_num(layers.normal, nan=0.0) >= 0.5

@@ -8,6 +8,7 @@ route with every method; write a self-contained HTML report (and Markdown) with 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -35,10 +36,11 @@ class DemoParams:
     """Sizes of the demo (chosen so that the whole run fits in about 10 minutes on 2 CPU cores)."""
 
     world_seed: int = 7
-    frames: int = 180  # per route, 10 Hz
-    epochs: int = 8
+    frames: int = 150  # per route, 10 Hz
+    epochs: int = 6
     map_length: float = 8.0  # [m] local maps, as the paper's mapping experiment
     lesta: bool = True
+    lesta_batch: int = 1024  # LeSTA's paper batch is 128; larger batches keep the demo within its time
 
 
 def inspect_stage(out: Path, scan: Path | None, cfg: Config) -> dict:
@@ -123,7 +125,7 @@ def platform_stage(out: Path, platform: str, cfg: Config, p: DemoParams) -> dict
     baselines = {"dem-trav": DemTravPredictor(eval_grid, dem_trav_preset(platform), z)}
     if p.lesta:
         grid = Grid.centered(cfg.grid.length_x, cfg.grid.length_y, cfg.grid.resolution)
-        params = lesta_preset(platform if platform in ("wheeled", "legged") else "paper")
+        params = dataclasses.replace(lesta_preset(platform), batch_size=p.lesta_batch)
         state, history = train_lesta(samples_from_cache(cache, train_seqs), grid, params, seed=0)
         save_lesta(run / "lesta.pt", state, params, history, {"train_seqs": train_seqs})
         baselines["lesta"] = LestaPredictor.from_checkpoint(run / "lesta.pt", eval_grid)
