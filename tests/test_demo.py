@@ -1,0 +1,21 @@
+"""End-to-end: the demo pipeline on a reduced configuration writes a complete report."""
+
+import json
+
+from gsat.config import Config, apply_overrides
+from gsat.demo import DemoParams, run_demo
+
+
+def test_demo_end_to_end_reduced(rellis_scan, tmp_path):
+    cfg = apply_overrides(Config(), ["train.batch_size=4", "train.workers=0"])
+    out = tmp_path / "demo"
+    result = run_demo(out, config=cfg, params=DemoParams(frames=30, epochs=1, lesta=False))
+    html = (out / "report.html").read_text()
+    assert "data:image/png;base64," in html and "Metrics" in html
+    metrics = json.loads((out / "metrics.json").read_text())
+    for platform in ("wheeled", "legged"):
+        for method in ("gsat", "dem-trav"):
+            for gt in ("semantic", "platform"):
+                assert 0.0 <= metrics[f"{platform}_{method}_{gt}_f1"] <= 1.0
+        assert (out / f"maps_{platform}.png").is_file() and (out / f"world_{platform}.png").is_file()
+    assert set(result["files"]) >= {"report_html", "report_md", "scan_bev", "metrics"}
