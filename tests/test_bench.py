@@ -13,8 +13,6 @@ from gsat.bench import (
     bench,
     flat_summary,
     level_and_crop,
-    level_scan,
-    real_returns,
     synthetic_bin,
 )
 from gsat.bev import Grid, crop_points
@@ -40,9 +38,13 @@ def _raw(n: int = 4000, seed: int = 0) -> np.ndarray:
 
 def test_fast_filter_level_and_crop_equal_the_reference_steps():
     raw, pose = _raw(), _pose()
-    np.testing.assert_array_equal(real_returns(raw), finite_returns(raw))
+    reference = np.isfinite(raw[:, :3]).all(1) & ~(raw[:, :3] == 0).all(1)
+    np.testing.assert_array_equal(finite_returns(raw), reference)
     kept = raw[finite_returns(raw)]
-    np.testing.assert_allclose(level_scan(kept, pose), level_points(kept, pose), atol=1e-5, rtol=0)
+    from gsat.supervision import levelling_rotation
+
+    expected = kept[:, :3].astype(np.float64) @ levelling_rotation(pose).T
+    np.testing.assert_allclose(level_points(kept, pose)[:, :3], expected, atol=1e-4, rtol=0)
     grid = Grid.centered(8.0, 6.0, 0.15)
     ref = level_points(kept, pose)
     ref = ref[crop_points(ref, grid, -2.0, 2.0)]

@@ -30,6 +30,8 @@ import numpy as np
 import torch
 
 from gsat.bev import Grid
+from gsat.data.frame import finite_returns
+from gsat.supervision import level_points
 
 log = logging.getLogger(__name__)
 
@@ -45,36 +47,6 @@ class BenchScan:
     path: Path
     pose: np.ndarray
     kind: str = "real"  # real | sim | synthetic
-
-
-def real_returns(points: np.ndarray) -> np.ndarray:
-    """Mask (N,) of real returns, as `gsat.data.frame.finite_returns` (finite, not (0, 0, 0)) but ~15x faster.
-
-    |x| + |y| + |z| is NaN/inf when any coordinate is, and 0 only for the no-return point (0, 0, 0).
-    """
-    s = np.abs(points[:, 0])
-    s += np.abs(points[:, 1])
-    s += np.abs(points[:, 2])
-    return np.isfinite(s) & (s > 0)
-
-
-def level_scan(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Points (N, >=3) into the levelled sensor frame (as `supervision.level_points`, column-wise: ~10x faster).
-
-    numpy's matmul takes a slow non-BLAS loop for the strided (N, 3) slice of an (N, 4) array (5-30 ms on a
-    real scan); nine scalar multiply-adds over contiguous columns avoid it.
-    """
-    from gsat.supervision import levelling_rotation
-
-    rot = levelling_rotation(np.asarray(pose, dtype=np.float64)).astype(np.float32)  # (3, 3)
-    out = np.array(points, dtype=np.float32, copy=True)  # (N, C), extra columns kept
-    src = np.ascontiguousarray(np.asarray(points, dtype=np.float32)[:, :3].T)  # (3, N) x, y, z [m]
-    for i in range(3):
-        col = rot[i, 0] * src[0]
-        col += rot[i, 1] * src[1]
-        col += rot[i, 2] * src[2]
-        out[:, i] = col
-    return out
 
 
 def level_and_crop(raw: np.ndarray, pose: np.ndarray, grid: Grid, z_range: tuple[float, float]) -> np.ndarray:
@@ -119,7 +91,7 @@ def load_levelled(scan: BenchScan, grid: Grid | None = None, z_range: tuple[floa
     raw = np.fromfile(scan.path, dtype="<f4").reshape(-1, 4)  # (N, 4) x, y, z [m], intensity
     if grid is not None:
         return level_and_crop(raw, scan.pose, grid, z_range)
-    return level_scan(raw[real_returns(raw)], scan.pose)
+    return level_points(raw[finite_returns(raw)], scan.pose)
 
 
 # ----------------------------------------------------------------------------- predictors

@@ -46,8 +46,11 @@ Plugging the model into a ROS 2 node (no ROS here, so this is the recipe, not co
   5. Optionally fuse a world map: `gsat.mapping.FusedMap(world_grid).add(local, pose)` per scan and publish
      `fused.local_map()` in the map frame at a low rate (a latched / transient-local QoS topic for nav2's
      static layer with `trinary_costmap: false`, or a rolling costmap layer subscribing the local grid).
-  Timing on this 2-core CPU: see `gsat.bench`; run the predictor in its own callback group / thread so the
-  ~10 Hz LiDAR callback never blocks TF.
+  Timing (`gsat.bench`, 2-core Xeon VM, one thread, real 131k-point RELLIS-3D scan, read to layers):
+  8 m x 8 m ~4.2 ms torch / ~3.6 ms onnxruntime, 24 m x 24 m (160 x 160) ~15 ms / ~17 ms, so 10 Hz leaves
+  the second core free. Run the predictor in its own callback group / thread so the LiDAR callback never
+  blocks TF, keep torch at one intra-op thread (two spinning OpenMP threads on a busy 2-core box cost 20x)
+  and export OPENBLAS_NUM_THREADS=1 for numpy.
 """
 
 from __future__ import annotations

@@ -51,10 +51,19 @@ def levelling_rotation(pose: np.ndarray) -> np.ndarray:
 
 
 def level_points(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Points (N, >=3) from the sensor frame into the levelled, sensor-centred frame (extra columns kept)."""
-    out = np.array(points, dtype=np.float32, copy=True)
-    rot = levelling_rotation(pose).astype(np.float32)
-    out[:, :3] = points[:, :3] @ rot.T
+    """Points (N, >=3) from the sensor frame into the levelled, sensor-centred frame (extra columns kept).
+
+    Nine multiply-adds over contiguous columns: numpy's matmul on the strided (N, 3) slice of an (N, 4)
+    array takes a slow loop (5-30 ms on a real scan).
+    """
+    rot = levelling_rotation(np.asarray(pose, dtype=np.float64)).astype(np.float32)  # (3, 3)
+    out = np.array(points, dtype=np.float32, copy=True)  # (N, C)
+    src = np.ascontiguousarray(np.asarray(points, dtype=np.float32)[:, :3].T)  # (3, N) x, y, z [m]
+    for i in range(3):  # three output axes, not points
+        col = rot[i, 0] * src[0]
+        col += rot[i, 1] * src[1]
+        col += rot[i, 2] * src[2]
+        out[:, i] = col
     return out
 
 
