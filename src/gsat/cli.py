@@ -255,6 +255,76 @@ def cmd_ablate(args) -> int:
     return 0
 
 
+def cmd_map(args) -> int:
+    """Per-scan local maps and a fused world map of a sequence: PNG, npz, nav2 map, ROS bag."""
+    from gsat.bev import Grid
+    from gsat.data.kitti import open_sequence
+    from gsat.data.maps import MapBagWriter, save_map_npz, save_nav2_map
+    from gsat.mapping import map_frames, world_grid_for
+    from gsat.viz.maps import save_map_png
+
+    cfg = _config(args)
+    grid = Grid.centered(args.range, args.range, cfg.grid.resolution)
+    if args.method == "gsat":
+        from gsat.export import make_predictor
+
+        if not args.checkpoint and not args.onnx:
+            raise CommandError("--method gsat needs --checkpoint RUN/best.pt (or --onnx MODEL.onnx)")
+        predictor = make_predictor(args.backend, checkpoint=args.checkpoint, onnx_path=args.onnx, grid=grid,
+                                   cache_dir=Path(args.out))
+    else:
+        from gsat.compare import make_baseline_predictor
+
+        predictor = make_baseline_predictor(args.method, grid, cfg, Path(args.checkpoint) if args.checkpoint else None,
+                                            args.preset)
+    seq = open_sequence(Path(args.data), args.seq)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    frames = (seq[i] for i in range(0, len(seq), args.every))
+    world = world_grid_for(seq.poses, grid)
+    bag_path = out / ("maps.bag" if args.ros1 else "maps")
+    with MapBagWriter(bag_path, version=1 if args.ros1 else 2) as writer:
+        def on_scan(frame, local):
+            writer.add(local, int(round(frame.stamp * 1e9)), pose=frame.pose, points=None)
+
+        fused = map_frames(frames, predictor, world, on_scan, progress=True, total=(len(seq) + args.every - 1)
+                           // args.every)
+        world_map = fused.local_map()
+        writer.add_world(world_map, int(round(seq.times[-1] * 1e9)), trajectory=np.asarray(fused.trajectory))
+    traj = np.asarray(fused.trajectory)[:, :2]
+    save_map_npz(out / "world.npz", world_map)
+    save_nav2_map(out / "world_nav2.png", out / "world_nav2.yaml", world_map)
+    save_map_png(out / "world.png", world_map, ("traversability", "anomaly", "elevation"), trajectory=traj,
+                 title=f"{args.method}: sequence {seq.name}")
+    summary = {"scans": len(fused.trajectory), "world_grid": [world.nx, world.ny], "out": str(out),
+               "bag": str(bag_path), "observed_cells": int(world_map.observed.sum())}
+    print(json.dumps(summary, indent=2))
+    _write_json(args.json, summary)
+    return 0
+
+
+def cmd_export(args) -> int:
+    """Export a trained GSAT network to ONNX (grid, centre, radius in the metadata)."""
+    from gsat.bev import Grid
+    from gsat.export import export_onnx
+
+    grid = Grid.centered(args.range, args.range, args.resolution) if args.range else None
+    result = export_onnx(Path(args.checkpoint), Path(args.out), grid=grid, opset=args.opset)
+    print(json.dumps(result if isinstance(result, dict) else {"out": str(result)}, indent=2, default=str))
+    return 0
+
+
+def cmd_bench(args) -> int:
+    """Per-scan end-to-end mapping time on the real scan and simulated OS1-64 scans (JSON)."""
+    from gsat.bench import bench, flat_summary
+
+    result = bench(checkpoint=args.checkpoint, repeats=args.repeats, backends=tuple(args.backends.split(",")))
+    flat = flat_summary(result)
+    print(json.dumps(flat, indent=2, default=float))
+    _write_json(args.json, flat)
+    return 0
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -408,6 +478,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write mean/std per configuration here (flat JSON)")
     _common(p)
     p.set_defaults(func=cmd_ablate)
+
+    p = sub.add_parser("map", help="local and fused traversability maps of a sequence (PNG, npz, nav2, bag)",
+                       epilog="example: gsat map --checkpoint runs/a/best.pt --data sim/ --seq 02 --out maps/")
+    p.add_argument("--checkpoint", help="GSAT RUN/best.pt, or a LeSTA checkpoint with --method lesta")
+    p.add_argument("--onnx", help="an exported ONNX model (with --backend onnx)")
+    p.add_argument("--method", choices=["gsat", "dem-trav", "lesta"], default="gsat")
+    p.add_argument("--backend", choices=["torch", "onnx"], default="torch")
+    p.add_argument("--preset", default="wheeled", help="DEM-Trav thresholds for --method dem-trav")
+    p.add_argument("--data", required=True, help="folder dataset")
+    p.add_argument("--seq", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--range", type=float, default=8.0, help="local map side [m] (paper: 8 m)")
+    p.add_argument("--every", type=int, default=1, help="use every N-th scan")
+    p.add_argument("--ros1", action="store_true", help="write a ROS 1 .bag instead of a ROS 2 mcap bag")
+    p.add_argument("--json")
+    _common(p)
+    p.set_defaults(func=cmd_map)
+
+    p = sub.add_parser("export", help="export a trained network to ONNX",
+                       epilog="example: gsat export --checkpoint runs/a/best.pt --out gsat.onnx --range 8")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--range", type=float, help="grid side [m] of the exported model (default: the trained grid)")
+    p.add_argument("--resolution", type=float, default=0.15)
+    p.add_argument("--opset", type=int, default=17)
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("bench", help="per-scan mapping speed (JSON)", epilog="example: gsat bench --json bench.json")
+    p.add_argument("--checkpoint", help="a trained checkpoint (default: an untrained network of the same size)")
+    p.add_argument("--backends", default="torch,onnx")
+    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("demo", help="run the pipeline on built-in data (what `make demo` runs)")
     p.add_argument("--out", default="demo-out", help="output folder")
