@@ -1,0 +1,533 @@
+"""Navigation benchmark (paper Sec. VI-B, Table III, Fig. 8): GSAT vs DEM-Trav vs LeSTA with DWA in closed loop.
+
+Protocol
+- Worlds: the `hill` preset with denser low-bush patches (`NAV_OVERRIDES`: 12 patches of 45 low bushes,
+  i.e. 20-40 m^2 regions a Husky can push through), the same for training and evaluation; evaluation
+  world seeds must differ from the training world seed.
+- Robot: a Husky-class skid-steer (`gsat.sim.config.husky_defaults`) with an OS1-64 (512 x 10 Hz)
+  0.75 m above the ground: crosses low bushes (< 0.6 m) slowly, not high bushes, trees, rocks, logs,
+  steps above 0.15 m or slopes above 27 deg.
+- Training (`prepare_nav_models`): `sequences` drives in the training world recorded with
+  `gsat.sim.drive.simulate`, the Husky's parameters given to the `legged` section so that the operator
+  behaves like the legged one (excursions into low bushes and rough ground beside the trails), with
+  `RECORD_OVERRIDES` (80 % of the goals off the trail, little preference for trails: driving across
+  slopes); sequences split 80/20 into train/val; GSAT (`gsat.train.train`, `epochs`) and
+  LeSTA (`train_lesta`, the husky preset, on the train split's cached samples at 8 m x 8 m / 0.15 m);
+  DEM-Trav uses the Husky thresholds (step 0.3 m, roughness 0.1 m, slope 1.0 rad). GSAT's checkpoint is
+  the last epoch's (`best.pt` is selected by F1 against semantic labels, which call every bush anomalous).
+- Trials (`make_trials`): trial i of (seed, world seed) picks a low-bush patch (in a seeded order), a
+  direction, and a start and goal 8-12 m on either side of the patch's deepest point, in the open (2 m
+  from anything the Husky cannot enter: the robot starts without costmap history); the route is the
+  truth's shortest path start -> patch centre -> goal for the Husky (clearance >= its radius from every
+  blocked cell), cut into local goals about 3 m apart with the patch centre among them, so that a method
+  that treats low bushes as obstacles has to detour or fails; routes with fewer than `min_obstacles`
+  rigid obstacles (trees, rocks, high bushes, ...) within `obstacle_radius` are rejected. Each trial has
+  its own noise seed; the same (seed, world seed, index) always gives the same trial.
+- Missions (`gsat.sim.nav`): 10 Hz scan -> the method's 8 m x 8 m local map at 0.15 m -> rolling
+  costmap (threshold 0.5, unknown free) -> DWA towards the next local goal -> platform model; collisions
+  against the truth, recovery, failure when recovery fails (see gsat.sim.nav).
+- Report per method: success N/trials, average collisions (over all trials), path length [m] and time [s]
+  (means over the successful trials; `_all` variants over every trial), failure reasons.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json as jsonlib
+import logging
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+from tqdm import tqdm
+
+from gsat.bev import Grid
+from gsat.sim.config import husky_defaults, sim_config
+from gsat.sim.lidar import Raycaster, sensor_model
+from gsat.sim.nav import Navigator, NavParams, Trial, TrialResult, TruthPredictor, in_collision
+from gsat.sim.platform import HIGH_BUSH_VEG, LOW_BUSH_VEG, PlatformModel
+from gsat.sim.route import Planner, shortest_path
+from gsat.sim.terrain import nearest_cell
+
+log = logging.getLogger(__name__)
+
+NAV_PRESET = "hill"
+NAV_OVERRIDES = ("objects.low_bush_patches=12", "objects.low_bushes_per_patch=45")
+TRAIN_WORLD_SEED = 100
+EVAL_WORLD_SEED = 1
+METHODS = ("dem-trav", "lesta", "gsat")  # Table III order
+LABELS = {"dem-trav": "DEM-Trav", "lesta": "LeSTA", "gsat": "GSAT (ours)", "truth": "Ground truth"}
+MANIFEST = "nav_models.json"
+# The operator of the training drives: most goals off the trail (low bushes, rough ground) and little
+# preference for trails, so that the Husky crosses uneven road, slopes and low bushes (paper Sec. VI-B).
+RECORD_OVERRIDES = {"drive.excursion_share": 0.8, "platform.off_trail_cost": 0.3}
+PAPER = {"dem-trav": (4, 6.6), "lesta": (6, 4.6), "gsat": (10, 0.2)}  # Table III: successes / 10, collisions
+
+
+@dataclass
+class TrialParams:
+    """How trials are drawn (distances in metres)."""
+
+    approach_min: float = 8.0  # [m] start / goal distance from the bush patch's centre
+    approach_max: float = 12.0
+    waypoint_spacing: float = 3.0  # [m] between local goals
+    min_patch_area: float = 15.0  # [m^2] low-bush patches smaller than this are not used
+    obstacle_radius: float = 2.5  # [m] rigid obstacles this close to the route count as "near"
+    min_obstacles: int = 3  # rigid obstacle instances near the route, at least
+    max_detour: float = 1.6  # route length / (start-centre + centre-goal distance), at most
+    margin: float = 8.0  # [m] starts and goals stay this far inside the world
+    end_clearance: float = 2.0  # [m] starts and goals this far from blocked cells (no costmap history at the start)
+    plan_resolution: float = 0.4  # [m] route planning grid
+    tries: int = 60  # directions tried per patch
+
+
+# ----------------------------------------------------------------------------- worlds and platform
+
+
+def husky_model(world) -> PlatformModel:
+    """The Husky's tracking model and truth (`blocked`) on a world's terrain."""
+    return PlatformModel("husky", husky_defaults(), world.factors)
+
+
+def husky_overrides() -> dict[str, Any]:
+    """`platform.key: value` overrides that give the Husky's parameters to the simulated platform's section."""
+    return {f"platform.{k}": v for k, v in dataclasses.asdict(husky_defaults()).items()}
+
+
+def nav_world(seed: int, overrides: list[str] | None = None):
+    """The navigation world of a seed (hill preset + NAV_OVERRIDES + overrides)."""
+    from gsat.sim.world import build_world
+
+    cfg = sim_config(NAV_PRESET, list(NAV_OVERRIDES) + list(overrides or []))
+    return build_world(NAV_PRESET, seed, cfg)
+
+
+# ----------------------------------------------------------------------------- trials
+
+
+def route_planner(world, model: PlatformModel) -> Planner:
+    """Truth planner of the platform: cells keeping its radius from blocked cells, cost rising near them."""
+    clearance = ndimage.distance_transform_edt(~model.blocked) * world.grid.resolution  # [m]
+    allowed = clearance >= model.cfg.radius
+    cost = np.where(allowed, 1.0 + 3.0 * np.clip(1.5 - clearance, 0.0, 1.5), np.inf)
+    return Planner(world.grid, cost, clearance, allowed)
+
+
+def bush_patches(world, model: PlatformModel, min_area: float) -> list[dict]:
+    """Low-bush patches of at least min_area [m^2]: centre (deepest drivable low-bush cell), area, depth [m]."""
+    g = world.grid
+    low = world.rasters["veg_kind"] == LOW_BUSH_VEG
+    closed = ndimage.binary_closing(low, iterations=2) | low
+    labels, n = ndimage.label(closed)
+    if n == 0:
+        return []
+    idx = np.arange(1, n + 1)
+    area = ndimage.sum(closed, labels, idx) * g.resolution**2
+    depth = ndimage.distance_transform_edt(closed) * g.resolution
+    clearance = ndimage.distance_transform_edt(~model.blocked) * g.resolution
+    score = np.where(low & (clearance >= model.cfg.radius), depth, -1.0)
+    best = ndimage.maximum(score, labels, idx)
+    pos = ndimage.maximum_position(score, labels, idx)
+    out = []
+    for k in range(n):  # one entry per patch (a dozen), not per cell
+        if area[k] >= min_area and best[k] > 0:
+            i, j = pos[k]
+            out.append({"centre": np.array([g.x_min + (i + 0.5) * g.resolution, g.y_min + (j + 0.5) * g.resolution]),
+                        "area": float(area[k]), "depth": float(best[k])})
+    return out
+
+
+def _subdivide(path: np.ndarray, spacing: float) -> np.ndarray:
+    """Points (n, 2) along a polyline about `spacing` [m] apart, ending at its last point (its start excluded)."""
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    n = max(1, int(np.ceil(arc[-1] / spacing - 1e-9)))
+    s = arc[-1] * np.arange(1, n + 1) / n
+    return np.stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])], axis=1)
+
+
+def rigid_obstacles_near(world, model: PlatformModel, route: np.ndarray, radius: float) -> int:
+    """Number of rigid obstacle instances (solid objects above max_step, high bushes) within radius [m] of a route."""
+    g, r = world.grid, world.rasters
+    on_route = np.zeros(g.shape, dtype=bool)
+    ix, iy = nearest_cell(g, route)
+    on_route[ix, iy] = True
+    near = ndimage.distance_transform_edt(~on_route) * g.resolution <= radius
+    rigid = model.blocked & ((r["obstacle_height"] > model.cfg.max_step) | (r["veg_kind"] == HIGH_BUSH_VEG))
+    ids = r["instances"][near & rigid]
+    return int(len(np.unique(ids[ids > 0])))
+
+
+def trial_seed(seed: int, world_seed: int, index: int) -> int:
+    """Noise seed of trial `index` (tracking and LiDAR noise)."""
+    return int(np.random.SeedSequence([int(seed), int(world_seed), int(index), 9]).generate_state(1)[0])
+
+
+def make_trials(world, model: PlatformModel, n: int, seed: int = 0, params: TrialParams | None = None) -> list[Trial]:
+    """`n` trials in a world: routes that cross a low-bush patch and pass rigid obstacles (see the module doc)."""
+    tp = params or TrialParams()
+    patches = bush_patches(world, model, tp.min_patch_area)
+    if not patches:
+        raise ValueError(f"world seed {world.seed}: no low-bush patch of {tp.min_patch_area} m^2 to cross")
+    planner = route_planner(world, model)
+    g = world.grid
+    factor = max(1, int(round(tp.plan_resolution / g.resolution)))
+    order = np.random.default_rng([int(seed), int(world.seed), 8]).permutation(len(patches))
+    low = world.rasters["veg_kind"] == LOW_BUSH_VEG
+    trials = []
+    for i in range(n):
+        rng = np.random.default_rng([int(seed), int(world.seed), i, 7])
+        trial = None
+        for attempt in range(len(patches)):
+            patch = patches[order[(i + attempt) % len(patches)]]
+            trial = _draw_trial(world, model, planner, patch, low, factor, rng, tp, i)
+            if trial is not None:
+                break
+        if trial is None:
+            raise ValueError(f"world seed {world.seed}: could not draw trial {i} (no patch gives a valid route)")
+        trial.seed = trial_seed(seed, world.seed, i)
+        trials.append(trial)
+    return trials
+
+
+def _draw_trial(world, model, planner: Planner, patch: dict, low: np.ndarray, factor: int,
+                rng: np.random.Generator, tp: TrialParams, index: int) -> Trial | None:
+    """One trial through `patch`, or None when no direction gives a valid route."""
+    g = world.grid
+    c = patch["centre"]
+    lo = np.array([g.x_min, g.y_min]) + tp.margin
+    hi = np.array([g.x_max, g.y_max]) - tp.margin
+    for _ in range(tp.tries):
+        a = rng.uniform(0, 2 * np.pi)
+        u = np.array([np.cos(a), np.sin(a)])
+        start = c - rng.uniform(tp.approach_min, tp.approach_max) * u
+        goal = c + rng.uniform(tp.approach_min, tp.approach_max) * u
+        if not ((start >= lo).all() and (start <= hi).all() and (goal >= lo).all() and (goal <= hi).all()):
+            continue
+        ends = np.stack([start, goal])
+        ix, iy = nearest_cell(g, ends)
+        if not (planner.allowed[ix, iy].all() and (planner.clearance[ix, iy] >= tp.end_clearance).all()):
+            continue
+        if low[ix, iy].any():
+            continue
+        first = shortest_path(planner, start, c, factor)
+        second = shortest_path(planner, c, goal, factor) if first is not None else None
+        if second is None:
+            continue
+        first = np.vstack([start, first])
+        second = np.vstack([first[-1], second, goal])
+        route = np.vstack([first, second[1:]])
+        length = float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum())
+        if length > tp.max_detour * float(np.hypot(*(c - start)) + np.hypot(*(goal - c))):
+            continue
+        near = rigid_obstacles_near(world, model, route, tp.obstacle_radius)
+        if near < tp.min_obstacles:
+            continue
+        waypoints = np.vstack([_subdivide(first, tp.waypoint_spacing), _subdivide(second, tp.waypoint_spacing)])
+        d0 = waypoints[0] - start
+        yaw = float(np.arctan2(d0[1], d0[0]))
+        if in_collision(model, start[0], start[1], yaw):
+            continue
+        info = {"patch_centre": [round(float(v), 2) for v in c], "patch_area_m2": round(patch["area"], 1),
+                "rigid_obstacles_near": near, "route_length_m": round(length, 2)}
+        return Trial(index, np.array([start[0], start[1], yaw]), waypoints, 0, route, info)
+    return None
+
+
+# ----------------------------------------------------------------------------- methods and runs
+
+
+def map_grid() -> Grid:
+    """The benchmark's local map grid: 8 m x 8 m at 0.15 m (paper)."""
+    p = NavParams()
+    return Grid.centered(p.map_length, p.map_length, p.map_resolution)
+
+
+def make_method(name: str, checkpoint: str | Path | None = None, lesta_checkpoint: str | Path | None = None,
+                model: PlatformModel | None = None, device: str = "cpu"):
+    """The mapping method `name` on the benchmark grid: gsat, dem-trav, lesta or truth (oracle)."""
+    grid = map_grid()
+    if name == "dem-trav":
+        from gsat.baselines.dem_trav import dem_trav_preset
+        from gsat.predict import DemTravPredictor
+
+        return DemTravPredictor(grid, dem_trav_preset("husky"))
+    if name == "lesta":
+        from gsat.predict import LestaPredictor
+
+        if lesta_checkpoint is None:
+            raise ValueError("method lesta needs a LeSTA checkpoint (--lesta-checkpoint, or --models from "
+                             "prepare_nav_models)")
+        return LestaPredictor.from_checkpoint(Path(lesta_checkpoint), grid, device)
+    if name == "gsat":
+        from gsat.predict import GSATPredictor
+
+        if checkpoint is None:
+            raise ValueError("method gsat needs a GSAT checkpoint (--checkpoint, or --models from prepare_nav_models)")
+        return GSATPredictor.from_checkpoint(Path(checkpoint), grid, device)
+    if name == "truth":
+        if model is None:
+            raise ValueError("method truth needs the platform model")
+        return TruthPredictor(model, grid)
+    raise ValueError(f"unknown method {name!r} (known: gsat, dem-trav, lesta, truth, all)")
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run a block with `n` torch intra-op threads (small per-scan networks are fastest single-threaded)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def summarise(results: list[TrialResult]) -> dict:
+    """Success count, mean collisions, path length and time (successful trials and all), failure reasons."""
+    n = len(results)
+    ok = [r for r in results if r.success]
+
+    def mean(values: list[float]) -> float | None:
+        return round(float(np.mean(values)), 3) if values else None
+
+    reasons = Counter(r.reason for r in results)
+    return {
+        "success": len(ok),
+        "trials": n,
+        "success_rate": round(len(ok) / max(n, 1), 3),
+        "collisions_mean": mean([r.collisions for r in results]),
+        "collisions_total": int(sum(r.collisions for r in results)),
+        "path_length_m": mean([r.path_length for r in ok]),
+        "time_s": mean([r.time for r in ok]),
+        "path_length_all_m": mean([r.path_length for r in results]),
+        "time_all_s": mean([r.time for r in results]),
+        "reasons": ",".join(f"{k}:{v}" for k, v in sorted(reasons.items())),
+    }
+
+
+def table_iii(summaries: dict[str, dict], paper: bool = True) -> str:
+    """Markdown Table III: success N/trials, average collisions, path length, time per method."""
+    head = "| Method | Success | Avg. collisions | Path length [m] | Time [s] |"
+    if paper:
+        head += " Paper (success, collisions) |"
+    rows = [head, "|" + "---|" * (6 if paper else 5)]
+    for name, s in summaries.items():
+
+        def fmt(v, spec: str) -> str:
+            return "-" if v is None else format(v, spec)
+
+        row = (f"| {LABELS.get(name, name)} | {s['success']}/{s['trials']} | {fmt(s['collisions_mean'], '.1f')} | "
+               f"{fmt(s['path_length_m'], '.1f')} | {fmt(s['time_s'], '.1f')} |")
+        if paper:
+            ref = PAPER.get(name)
+            row += f" {ref[0]}/10, {ref[1]} |" if ref else " - |"
+        rows.append(row)
+    return "\n".join(rows)
+
+
+def read_manifest(path: str | Path | None) -> dict:
+    """The nav_models.json of a prepare_nav_models folder, or beside / above a checkpoint file; {} when none."""
+    if path is None:
+        return {}
+    p = Path(path)
+    folders = [p] if p.is_dir() else list(p.parents[:2]) if p.is_file() else []
+    for folder in folders:
+        f = folder / MANIFEST
+        if f.is_file():
+            return jsonlib.loads(f.read_text())
+    return {}
+
+
+def navigate(
+    method: str = "gsat",
+    checkpoint: str | Path | None = None,
+    lesta_checkpoint: str | Path | None = None,
+    world_seed: int = EVAL_WORLD_SEED,
+    trials: int = 10,
+    json: str | Path | None = None,
+    png: str | Path | None = None,
+    seed: int = 0,
+    models: str | Path | None = None,
+    train_world_seed: int | None = None,
+    overrides: list[str] | None = None,
+    params: NavParams | None = None,
+    trial_params: TrialParams | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict:
+    """Run the navigation benchmark for one method or 'all' (Table III); returns (and writes) the results.
+
+    `models` is a `prepare_nav_models` folder (checkpoints and the training world seed come from its
+    nav_models.json unless given). Raises ValueError when `world_seed` is the training world's seed.
+    """
+    t_start = time.perf_counter()
+    if models is not None and not (Path(models) / MANIFEST).is_file():
+        raise FileNotFoundError(f"{models}: no {MANIFEST} (written by prepare_nav_models)")
+    manifest = read_manifest(models) or read_manifest(checkpoint) or read_manifest(lesta_checkpoint)
+    checkpoint = checkpoint or manifest.get("gsat_checkpoint")
+    lesta_checkpoint = lesta_checkpoint or manifest.get("lesta_checkpoint")
+    if train_world_seed is None:
+        train_world_seed = manifest.get("world_seed_train")
+    if train_world_seed is not None and int(train_world_seed) == int(world_seed):
+        raise ValueError(f"world seed {world_seed} is the training world's seed; evaluate on another world seed")
+    names = list(METHODS) if method == "all" else [method]
+    methods = {n: make_method(n, checkpoint, lesta_checkpoint, None, device) for n in names if n != "truth"}
+    params = params or NavParams()
+    world = nav_world(world_seed, overrides)
+    model = husky_model(world)
+    if "truth" in names:
+        methods["truth"] = make_method("truth", model=model)
+    trial_list = make_trials(world, model, trials, seed, trial_params)
+    caster = Raycaster(world.mesh)
+    sensor = sensor_model(params.lidar, params.columns)
+    results: dict[str, list[TrialResult]] = {}
+    per_trial = []
+    with torch_threads(1):
+        for name in names:
+            nav = Navigator(world, model, methods[name], params, caster, sensor)
+            bar = tqdm(trial_list, desc=f"navigate {name}", unit="trial",
+                       disable=not (progress and sys.stderr.isatty()))
+            results[name] = []
+            for trial in bar:
+                res = nav.run(trial)
+                results[name].append(res)
+                per_trial.append({"method": name, "trial": trial.index, **res.summary(),
+                                  **{f"timing_{k}_s": v for k, v in res.timing.items()}})
+                log.info("%s trial %d: %s after %.1f s, %d collisions", name, trial.index, res.reason, res.time,
+                         res.collisions)
+    summaries = {name: summarise(res) for name, res in results.items()}
+    out: dict[str, Any] = {
+        "world_preset": NAV_PRESET,
+        "world_overrides": list(NAV_OVERRIDES) + list(overrides or []),
+        "world_seed": int(world_seed),
+        "train_world_seed": None if train_world_seed is None else int(train_world_seed),
+        "trials": int(trials),
+        "seed": int(seed),
+        "methods": names,
+        "checkpoint": None if checkpoint is None else str(checkpoint),
+        "lesta_checkpoint": None if lesta_checkpoint is None else str(lesta_checkpoint),
+    }
+    for name, s in summaries.items():
+        out.update({f"{name}_{k}": v for k, v in s.items()})
+    steps = sum(r["steps"] for r in per_trial)
+    out["table"] = table_iii(summaries)
+    out["sim_steps"] = int(steps)
+    out["wall_s"] = round(time.perf_counter() - t_start, 2)
+    out["trial_specs"] = [{"trial": t.index, "start": [round(float(v), 3) for v in t.start],
+                           "goal": [round(float(v), 3) for v in t.waypoints[-1]], "waypoints": len(t.waypoints),
+                           "length_m": round(t.length, 2), "seed": t.seed, **t.info} for t in trial_list]
+    out["per_trial"] = per_trial
+    if png:
+        from gsat.viz.nav import draw_navigation
+
+        draw_navigation(world, model, trial_list, results, png,
+                        title=f"{NAV_PRESET} world seed {world_seed}: {', '.join(LABELS.get(n, n) for n in names)}")
+        out["png"] = str(png)
+    if json:
+        from gsat.data.kitti import atomic_write_text
+
+        atomic_write_text(Path(json), jsonlib.dumps(out, indent=2) + "\n")
+        out["json"] = str(json)
+    return out
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def prepare_nav_models(
+    out: str | Path,
+    world_seed_train: int = TRAIN_WORLD_SEED,
+    sequences: int = 5,
+    frames: int = 1200,
+    epochs: int = 25,
+    seed: int = 0,
+    columns: int = 512,
+    device: str = "cpu",
+    cfg=None,
+    record_overrides: dict | None = None,
+    progress: bool = True,
+) -> dict:
+    """Record the Husky's training drives in the training world, train GSAT and LeSTA; writes out/nav_models.json.
+
+    `record_overrides` (default RECORD_OVERRIDES) adjust the operator of the recordings. Layout:
+    out/data/<NN>/ (recorded sequences), out/gsat/ (GSAT run: last.pt, cache/), out/lesta.pt.
+    Sequences already recorded with the same arguments are kept.
+    """
+    import yaml
+
+    from gsat.baselines.lesta import lesta_preset, samples_from_cache, save_lesta, train_lesta
+    from gsat.config import Config
+    from gsat.data.kitti import atomic_write_text
+    from gsat.sim.drive import simulate
+    from gsat.train import train
+
+    if sequences < 2:
+        raise ValueError("prepare_nav_models needs at least 2 sequences (80/20 train/val split)")
+    t0 = time.perf_counter()
+    out = Path(out)
+    data = out / "data"
+    overrides = {**{o.split("=", 1)[0]: yaml.safe_load(o.split("=", 1)[1]) for o in NAV_OVERRIDES}, **husky_overrides(),
+                 **(RECORD_OVERRIDES if record_overrides is None else record_overrides)}
+    names = [f"{i:02d}" for i in range(sequences)]
+    recorded = []
+    for i, name in enumerate(names):
+        route_seed = 1000 * int(world_seed_train) + i
+        sim_yaml = data / name / "sim.yaml"
+        if sim_yaml.is_file():
+            args = yaml.safe_load(sim_yaml.read_text()).get("args", {})
+            if (args.get("seed") == int(world_seed_train) and args.get("frames") == frames
+                    and args.get("route_seed") == route_seed and args.get("columns") == columns
+                    and args.get("overrides") == jsonlib.loads(jsonlib.dumps(overrides))):
+                recorded.append({"sequence": name, "skipped": True})
+                continue
+        s = simulate(NAV_PRESET, "legged", world_seed_train, frames, name, data, lidar="os1-64", columns=columns,
+                     route_seed=route_seed, overrides=overrides, progress=progress)
+        recorded.append({k: s[k] for k in ("sequence", "frames", "route_length_m", "excursions", "tau_mean",
+                                           "total_s") if k in s} | {"sequence": name})
+    n_val = max(1, int(round(0.2 * sequences)))
+    train_seqs, val_seqs = names[:-n_val], names[-n_val:]
+    t1 = time.perf_counter()
+    cfg = cfg or Config()
+    cfg.train.device = device
+    summary = train(data, train_seqs, val_seqs, out / "gsat", cfg, device=device, seed=seed, epochs=epochs,
+                    progress=progress)
+    t2 = time.perf_counter()
+    params = lesta_preset("husky")
+    state, history = train_lesta(samples_from_cache(out / "gsat" / "cache", train_seqs), map_grid(), params, seed)
+    lesta_path = save_lesta(out / "lesta.pt", state, params, history,
+                            extra={"world_seed_train": int(world_seed_train), "train_seqs": train_seqs})
+    t3 = time.perf_counter()
+    manifest = {
+        "world_preset": NAV_PRESET,
+        "world_overrides": list(NAV_OVERRIDES),
+        "world_seed_train": int(world_seed_train),
+        "platform": "husky (recorded as the legged section with husky_defaults())",
+        "record_overrides": {k: v for k, v in overrides.items() if not k.startswith("platform.")
+                             or k in (record_overrides or RECORD_OVERRIDES)},
+        "columns": int(columns),
+        "frames": int(frames),
+        "sequences": recorded,
+        "train_seqs": train_seqs,
+        "val_seqs": val_seqs,
+        "epochs": int(epochs),
+        "seed": int(seed),
+        "gsat_checkpoint": str(out / "gsat" / "last.pt"),
+        "gsat_summary": {k: summary.get(k) for k in ("epochs", "completed", "best")},
+        "lesta_checkpoint": str(lesta_path),
+        "lesta_stop_reason": history.get("stop_reason"),
+        "lesta_cells": history.get("cells"),
+        "record_s": round(t1 - t0, 1),
+        "gsat_train_s": round(t2 - t1, 1),
+        "lesta_train_s": round(t3 - t2, 1),
+    }
+    atomic_write_text(out / MANIFEST, jsonlib.dumps(manifest, indent=2, default=str) + "\n")
+    return manifest

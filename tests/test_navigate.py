@@ -1,0 +1,145 @@
+"""Navigation protocol: trials, a short mission in a small world, reports, training-world guard, recording."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from gsat.navigate import (
+    TrialParams,
+    bush_patches,
+    husky_model,
+    make_trials,
+    nav_world,
+    navigate,
+    prepare_nav_models,
+    rigid_obstacles_near,
+    summarise,
+    table_iii,
+)
+from gsat.sim.nav import NavParams, TrialResult
+from gsat.sim.platform import LOW_BUSH_VEG
+from gsat.sim.terrain import nearest_cell
+
+SMALL = ["world.size=40"]
+SHORT = TrialParams(approach_min=4.0, approach_max=5.0, min_obstacles=1, margin=5.0, min_patch_area=10.0,
+                    end_clearance=1.0)
+
+
+@pytest.fixture(scope="module")
+def world60():
+    world = nav_world(3, ["world.size=60"])
+    return world, husky_model(world)
+
+
+def test_trials_cross_low_bushes_near_rigid_obstacles_and_repeat(world60):
+    world, model = world60
+    tp = TrialParams(approach_min=5.0, approach_max=7.0, margin=6.0)
+    trials = make_trials(world, model, 3, seed=0, params=tp)
+    again = make_trials(world, model, 3, seed=0, params=tp)
+    other = make_trials(world, model, 3, seed=1, params=tp)
+    low = world.rasters["veg_kind"] == LOW_BUSH_VEG
+    patches = [p["centre"] for p in bush_patches(world, model, tp.min_patch_area)]
+    for t, u, o in zip(trials, again, other, strict=True):
+        np.testing.assert_array_equal(t.start, u.start)
+        np.testing.assert_array_equal(t.waypoints, u.waypoints)
+        assert t.seed == u.seed and t.seed != o.seed
+        assert not np.array_equal(t.start, o.start)
+        ix, iy = nearest_cell(world.grid, t.waypoints)
+        assert low[ix, iy].any()  # a local goal inside a low-bush patch: the route must cross it
+        assert min(np.hypot(*(t.waypoints - c).T).min() for c in patches) < 0.5  # the patch's centre
+        assert rigid_obstacles_near(world, model, t.route, tp.obstacle_radius) >= tp.min_obstacles
+        gaps = np.linalg.norm(np.diff(np.vstack([t.start[None, :2], t.waypoints]), axis=0), axis=1)
+        assert gaps.max() <= tp.waypoint_spacing + 0.5
+        assert not model.blocked[nearest_cell(world.grid, t.route)].any()  # the route is drivable in truth
+    assert len({t.seed for t in trials}) == 3
+
+
+def test_short_truth_mission_in_a_small_world_succeeds_and_reports(tmp_path):
+    out = navigate("truth", world_seed=3, trials=1, overrides=SMALL, trial_params=SHORT, json=tmp_path / "nav.json",
+                   png=tmp_path / "nav.png", progress=False)
+    assert out["truth_success"] == 1 and out["truth_collisions_mean"] == 0.0
+    assert out["truth_path_length_m"] > 6.0 and 0 < out["truth_time_s"] < 60.0
+    assert "| Ground truth | 1/1 | 0.0 |" in out["table"]
+    saved = json.loads((tmp_path / "nav.json").read_text())
+    assert saved["world_seed"] == 3 and saved["per_trial"][0]["success"] is True
+    assert saved["trial_specs"][0]["patch_area_m2"] >= SHORT.min_patch_area
+    assert (tmp_path / "nav.png").stat().st_size > 10_000
+
+
+def test_short_dem_trav_mission_runs_and_is_deterministic():
+    kwargs = dict(world_seed=3, trials=1, overrides=SMALL, trial_params=SHORT, progress=False,
+                  params=NavParams(time_limit=6.0))
+    a = navigate("dem-trav", **kwargs)
+    b = navigate("dem-trav", **kwargs)
+    assert a["per_trial"][0]["steps"] == 60 or a["dem-trav_success"] == 1
+    for key in ("steps", "path_length_m", "collisions", "reason"):
+        assert a["per_trial"][0][key] == b["per_trial"][0][key]
+    assert a["per_trial"][0]["path_length_m"] > 1.0
+
+
+def test_evaluation_refuses_the_training_world(tmp_path):
+    (tmp_path / "nav_models.json").write_text(json.dumps({"world_seed_train": 5, "gsat_checkpoint": "x.pt"}))
+    with pytest.raises(ValueError, match="training world"):
+        navigate("dem-trav", world_seed=5, models=tmp_path, progress=False)
+    with pytest.raises(ValueError, match="training world"):
+        navigate("dem-trav", world_seed=7, train_world_seed=7, progress=False)
+    with pytest.raises(FileNotFoundError):
+        navigate("dem-trav", world_seed=1, models=tmp_path / "missing", progress=False)
+    with pytest.raises(ValueError, match="checkpoint"):
+        navigate("gsat", world_seed=3, trials=1, overrides=SMALL, trial_params=SHORT, progress=False)
+
+
+def _result(success: bool, collisions: int, length: float, t: float, reason: str) -> TrialResult:
+    return TrialResult(success, reason, collisions, np.zeros((collisions, 2)), length, t, np.zeros((1, 3)), 0, 0, 1,
+                       {})
+
+
+def test_summary_and_table_iii():
+    res = [_result(True, 0, 20.0, 40.0, "goal"), _result(False, 3, 5.0, 90.0, "stuck"),
+           _result(True, 1, 22.0, 50.0, "goal")]
+    s = summarise(res)
+    assert s["success"] == 2 and s["trials"] == 3
+    assert s["collisions_mean"] == pytest.approx(4 / 3, abs=1e-3)
+    assert s["path_length_m"] == pytest.approx(21.0) and s["time_s"] == pytest.approx(45.0)
+    assert s["time_all_s"] == pytest.approx(60.0)
+    assert s["reasons"] == "goal:2,stuck:1"
+    table = table_iii({"dem-trav": s, "gsat": summarise(res[:1])})
+    lines = table.splitlines()
+    assert lines[0].startswith("| Method | Success | Avg. collisions")
+    assert lines[2] == "| DEM-Trav | 2/3 | 1.3 | 21.0 | 45.0 | 4/10, 6.6 |"
+    assert lines[3] == "| GSAT (ours) | 1/1 | 0.0 | 20.0 | 40.0 | 10/10, 0.2 |"
+    assert "| - | - |" in table_iii({"lesta": summarise([res[1]])})
+
+
+def test_prepare_records_husky_drives_and_splits(tmp_path, monkeypatch):
+    calls = {}
+
+    def fake_train(data, train_seqs, val_seqs, out, cfg, device=None, seed=None, epochs=None, progress=True):
+        calls["gsat"] = (Path(data), list(train_seqs), list(val_seqs), epochs)
+        return {"epochs": epochs, "completed": epochs, "best": {}}
+
+    def fake_lesta(samples, grid, params, seed):
+        calls["lesta"] = (grid.nx, params.max_traversable_step)
+        return {}, {"stop_reason": "test", "cells": 0}
+
+    monkeypatch.setattr("gsat.train.train", fake_train)
+    monkeypatch.setattr("gsat.baselines.lesta.train_lesta", fake_lesta)
+    monkeypatch.setattr("gsat.baselines.lesta.save_lesta", lambda path, *a, **k: Path(path))
+    manifest = prepare_nav_models(tmp_path, world_seed_train=11, sequences=2, frames=6, epochs=3, progress=False)
+    assert calls["gsat"] == (tmp_path / "data", ["00"], ["01"], 3)
+    assert calls["lesta"] == (53, 0.2)  # 8 m x 8 m at 0.15 m, the husky preset
+    assert manifest["world_seed_train"] == 11 and manifest["train_seqs"] == ["00"]
+    assert json.loads((tmp_path / "nav_models.json").read_text())["val_seqs"] == ["01"]
+    sim = yaml.safe_load((tmp_path / "data" / "00" / "sim.yaml").read_text())
+    assert sim["args"]["platform"] == "legged" and sim["args"]["columns"] == 512
+    legged = sim["config"]["legged"]
+    assert legged["length"] == pytest.approx(0.99) and legged["max_step"] == pytest.approx(0.15)
+    assert legged["gait_amplitude"] == 0.0 and sim["config"]["objects"]["low_bushes_per_patch"] == 45
+    assert sim["config"]["drive"]["excursion_share"] == 0.8 and legged["off_trail_cost"] == 0.3  # RECORD_OVERRIDES
+    again = prepare_nav_models(tmp_path, world_seed_train=11, sequences=2, frames=6, epochs=3, progress=False)
+    assert all(s.get("skipped") for s in again["sequences"])  # recorded drives are reused
