@@ -325,6 +325,17 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_navigate(args) -> int:
+    """Closed-loop DWA navigation benchmark in the simulator (paper Table III)."""
+    from gsat.navigate import navigate
+
+    result = navigate(method="all" if args.all else args.method, checkpoint=args.checkpoint,
+                      lesta_checkpoint=args.lesta_checkpoint, world_seed=args.world_seed, trials=args.trials,
+                      json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set)
+    print(json.dumps(result, indent=2, default=str)[:20000])
+    return 0
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -511,6 +522,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("navigate", help="closed-loop DWA navigation benchmark (paper Table III)",
+                       epilog="example: gsat navigate --all --models nav/ --world-seed 1 --trials 10 --png nav.png")
+    p.add_argument("--method", choices=["gsat", "dem-trav", "lesta"], default="gsat")
+    p.add_argument("--all", action="store_true", help="the three methods on the same trials")
+    p.add_argument("--checkpoint", help="GSAT checkpoint (default: from --models)")
+    p.add_argument("--lesta-checkpoint", help="LeSTA checkpoint (default: from --models)")
+    p.add_argument("--models", help="folder written by gsat.navigate.prepare_nav_models")
+    p.add_argument("--world-seed", type=int, default=1, help="evaluation world (not the training world)")
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json")
+    p.add_argument("--png")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[])
+    p.set_defaults(func=cmd_navigate)
 
     p = sub.add_parser("demo", help="run the pipeline on built-in data (what `make demo` runs)")
     p.add_argument("--out", default="demo-out", help="output folder")
