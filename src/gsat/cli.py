@@ -332,7 +332,8 @@ def cmd_navigate(args) -> int:
     result = navigate(method="all" if args.all else args.method, checkpoint=args.checkpoint,
                       lesta_checkpoint=args.lesta_checkpoint, world_seed=args.world_seed, trials=args.trials,
                       json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set)
-    print(json.dumps(result, indent=2, default=str)[:20000])
+    print(result.get("table") or json.dumps({k: v for k, v in result.items() if not isinstance(v, list)},
+                                            indent=2, default=str))
     return 0
 
 
