@@ -76,23 +76,18 @@ def cmd_inspect(args) -> int:
     import numpy as np
 
     from gsat.bev import Grid
-    from gsat.data.frame import finite_returns
-    from gsat.data.kitti import atomic_write_bytes, read_labels, read_scan
+    from gsat.data.kitti import atomic_write_bytes, read_scan_returns
     from gsat.data.ontology import load_ontology
     from gsat.inspection import inspect_points
 
     cfg = _config(args)
-    raw = read_scan(Path(args.scan))
-    keep = finite_returns(raw)
-    semantic = None
-    if args.labels:
-        semantic = (read_labels(Path(args.labels), len(raw))[keep] & 0xFFFF).astype(np.uint16)
+    points, semantic, _ = read_scan_returns(Path(args.scan), Path(args.labels) if args.labels else None)
     length = args.range if args.range is not None else cfg.grid.length_x
     res = args.resolution if args.resolution is not None else cfg.grid.resolution
     grid = Grid.centered(length, length if args.range is not None else cfg.grid.length_y, res)
-    report, label, count = inspect_points(np.asarray(raw[keep]), semantic, grid, load_ontology(cfg.data.ontology),
+    report, label, count = inspect_points(points, semantic, grid, load_ontology(cfg.data.ontology),
                                           (cfg.grid.z_min, cfg.grid.z_max))
-    report = {"scan": str(args.scan), "returns": int(keep.sum()), **report}
+    report = {"scan": str(args.scan), "returns": len(points), **report}
     print(json.dumps(report, indent=2))
     if args.npz:
         import io

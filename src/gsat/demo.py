@@ -15,12 +15,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from gsat.bev import Grid
 from gsat.config import Config, apply_overrides
-from gsat.data.frame import DataError, finite_returns
-from gsat.data.kitti import atomic_write_text, read_labels, read_scan
+from gsat.data.frame import DataError
+from gsat.data.kitti import atomic_write_text, read_scan_returns
 from gsat.data.ontology import load_ontology
 from gsat.fixtures import fixture
 from gsat.inspection import inspect_points
@@ -50,16 +48,12 @@ def inspect_stage(out: Path, scan: Path | None, cfg: Config) -> dict:
     scan = scan or fixture(DEFAULT_SCAN)
     if scan is None:
         raise DataError(f"no scan given and the fixture {DEFAULT_SCAN} is not available; pass --scan FILE.bin")
-    raw = read_scan(scan)
-    keep = finite_returns(raw)
     label_path = scan.with_suffix(".label")
-    semantic = None
-    if label_path.is_file():
-        semantic = (read_labels(label_path, len(raw))[keep] & 0xFFFF).astype(np.uint16)
+    points, semantic, _ = read_scan_returns(scan, label_path if label_path.is_file() else None)
     grid = Grid.centered(cfg.grid.length_x, cfg.grid.length_y, cfg.grid.resolution)
-    report, label, count = inspect_points(np.asarray(raw[keep]), semantic, grid, load_ontology(cfg.data.ontology),
+    report, label, count = inspect_points(points, semantic, grid, load_ontology(cfg.data.ontology),
                                           (cfg.grid.z_min, cfg.grid.z_max))
-    report = {"scan": str(scan), "returns": int(keep.sum()), **report}
+    report = {"scan": str(scan), "returns": len(points), **report}
     png = save_bev_labels(label, grid, out / "scan_bev.png", title=f"{scan.name}: BEV labels", count=count)
     atomic_write_text(out / "scan_stats.json", json.dumps(report, indent=2) + "\n")
     return {"scan_bev": png, "scan_stats": out / "scan_stats.json", "report": report}

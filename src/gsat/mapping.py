@@ -42,13 +42,10 @@ class LocalMap:
 
 def elevation_layer(points: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     """Highest z per cell (nx, ny) float32 (NaN empty) and the observed mask of points (N, >=3)."""
-    ix, iy, inside = grid.cell_index(points)
-    cell = ix[inside] * grid.ny + iy[inside]
-    flat = np.full(grid.nx * grid.ny, -np.inf, dtype=np.float32)
-    np.maximum.at(flat, cell, points[inside, 2].astype(np.float32))
-    observed = np.isfinite(flat)
-    flat[~observed] = np.nan
-    return flat.reshape(grid.shape), observed.reshape(grid.shape)
+    from gsat.baselines.elevation import elevation_grid
+
+    elevation = elevation_grid(points, grid)
+    return elevation, np.isfinite(elevation)
 
 
 def costmap_from_traversability(trav: np.ndarray) -> np.ndarray:

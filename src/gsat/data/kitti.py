@@ -97,6 +97,16 @@ def read_labels(path: Path, n_points: int | None = None) -> np.ndarray:
     return labels
 
 
+def read_scan_returns(scan: Path, labels: Path | None = None) -> tuple[np.ndarray, np.ndarray | None, int]:
+    """Real returns (N, 4) of a .bin scan, their semantic ids (N,) uint16 (or None) and the stored point count."""
+    raw = read_scan(Path(scan))
+    keep = finite_returns(raw)
+    semantic = None
+    if labels is not None:
+        semantic = (read_labels(Path(labels), len(raw))[keep] & 0xFFFF).astype(np.uint16)
+    return np.asarray(raw[keep]), semantic, len(raw)
+
+
 def _read_matrix_rows(path: Path, width: int, what: str) -> np.ndarray:
     rows = []
     for lineno, line in enumerate(path.read_text().splitlines(), 1):
