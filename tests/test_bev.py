@@ -258,6 +258,19 @@ def test_same_seed_same_subset_other_seed_other_subset():
     np.testing.assert_array_equal(g1.features, g2.features)
 
 
+def test_permuted_cloud_gives_the_same_pillars_bit_for_bit():
+    rng = np.random.default_rng(12)
+    grid = Grid.centered(3.0, 3.0, 0.15)
+    cloud = np.concatenate([off_boundary_cloud(rng, grid, 400), off_boundary_cloud(rng, grid, 300, cells=[(4, 7)])])
+    cloud = np.concatenate([cloud, cloud[:5]])  # duplicated points too
+    a = pillarize(cloud, grid, seed=3)
+    b = pillarize(cloud[rng.permutation(len(cloud))], grid, seed=3)
+    assert a.counts.max() == M  # a capped pillar: its random subset must not depend on the order
+    np.testing.assert_array_equal(a.features, b.features)
+    np.testing.assert_array_equal(a.coords, b.coords)
+    np.testing.assert_array_equal(a.counts, b.counts)
+
+
 def test_subset_is_roughly_uniform():
     rng = np.random.default_rng(0)
     grid = Grid(0.0, 0.0, 1.0, 1, 1)

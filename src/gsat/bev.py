@@ -95,26 +95,48 @@ def crop_points(points: np.ndarray, grid: Grid, z_min: float, z_max: float) -> n
     )
 
 
+def point_ranks(xyz_bits: np.ndarray, salt: int) -> np.ndarray:
+    """Pseudo-random ranks (n,) uint32 of points from their float32 bits (3, n) uint32 and a salt.
+
+    A function of each point's coordinates (and the salt), not of its position in the cloud, so the
+    random subset of a capped pillar is the same however the sensor driver orders its points: a scan
+    read from a bag maps exactly like its folder copy. Hash: odd-constant multiplies, then lowbias32.
+    """
+    u32 = np.uint32
+    h = np.multiply(xyz_bits[0], u32(0x9E3779B1))  # (n,) wrapping uint32 arithmetic
+    h ^= np.multiply(xyz_bits[1], u32(0x85EBCA77))
+    h ^= np.multiply(xyz_bits[2], u32(0xC2B2AE3D))
+    h ^= u32(salt & 0xFFFFFFFF)
+    h ^= h >> u32(16)
+    h *= u32(0x7FEB352D)
+    h ^= h >> u32(15)
+    h *= u32(0x846CA68B)
+    h ^= h >> u32(16)
+    return h
+
+
 def _sort_by_cell(
-    key: np.ndarray, idx: np.ndarray, n_cells: int, n_points: int, rng: np.random.Generator
+    key: np.ndarray, idx: np.ndarray, n_cells: int, n_points: int, rng: np.random.Generator | None,
+    rank: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Order (n,) of the points idx (n,) by cell key (n,), random within a cell, and the sorted keys (n,) uint64.
 
     One value sort of packed uint64 words [cell | 32 random bits | point index] (AVX-512 accelerated in
     numpy >= 2) replaces an argsort plus a per-pillar shuffle: the first M points of every cell are then
     a uniform random subset (a tie of the >= 16, usually 32, random bits falls back to input order).
+    The random bits are `rank` (n,) uint32 when given (`point_ranks`), else drawn from rng.
     """
     cell_bits = max(1, (n_cells - 1).bit_length())
     idx_bits = max(1, (n_points - 1).bit_length())
     rand_bits = 64 - cell_bits - idx_bits
+    if rank is None:  # 32 random bits per point from half as many raw 64-bit draws
+        rank = rng.bit_generator.random_raw(len(idx) // 2 + 1).view(np.uint32)[: len(idx)]
     if rand_bits < 16:  # huge grids or clouds: lexsort fallback (slower, same semantics)
-        o = np.lexsort((rng.random(len(idx)), key))
+        o = np.lexsort((idx, rank, key))
         return idx[o], key[o].astype(np.uint64)
     u64 = np.uint64
     word = np.left_shift(key, u64(64 - cell_bits), dtype=u64)
-    # 32 random bits per point from half as many raw 64-bit draws, shifted above the index field.
-    rand32 = rng.bit_generator.random_raw(len(idx) // 2 + 1).view(np.uint32)[: len(idx)]
-    rand = np.left_shift(rand32, u64(idx_bits), dtype=u64)
+    rand = np.left_shift(rank, u64(idx_bits), dtype=u64)  # shifted above the index field
     if rand_bits < 32:
         rand &= u64((1 << (64 - cell_bits)) - 1)
     rand |= idx.view(u64)
@@ -151,7 +173,9 @@ def pillarize(
 ) -> Pillars:
     """Crop points (N, >=3) and build the pillar tensor of eq. 4; a seeded random subset above M.
 
-    Pillar means and sigma_z are taken over all points of the pillar, before the cap to M.
+    Pillar means and sigma_z are taken over all points of the pillar, before the cap to M. The subset
+    (and the order of the points in a pillar) depends on the seed and on the points, not on their order
+    in the input: a permuted cloud gives the same pillars bit for bit (`point_ranks`).
     """
     from scipy.linalg.blas import sgemm  # local: keeps `import gsat.bev` light
 
@@ -190,7 +214,9 @@ def pillarize(
         fy += np.float32(grid.y_min + 0.5 * res)
         y -= fy
 
-    order, keys = _sort_by_cell(key[idx], idx, n_cells, len(x), rng)  # (n,), (n,)
+    # Random order within a cell from the points' own bits (x_l, y_l, z): independent of the input order.
+    rank = point_ranks(np.take(pts.view(np.uint32), idx, axis=1), int(rng.bit_generator.random_raw()))
+    order, keys = _sort_by_cell(key[idx], idx, n_cells, len(x), None, rank)  # (n,), (n,)
     first = np.empty(n, dtype=bool)
     first[0] = True
     np.not_equal(keys[1:], keys[:-1], out=first[1:])
