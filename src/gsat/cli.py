@@ -251,14 +251,22 @@ def cmd_ablate(args) -> int:
 
 
 def cmd_map(args) -> int:
-    """Per-scan local maps and a fused world map of a sequence: PNG, npz, nav2 map, ROS bag."""
+    """Per-scan local maps and a fused world map of a folder sequence or a bag: PNG, npz, nav2 map, ROS bag."""
     from gsat.bev import Grid
-    from gsat.data.kitti import open_sequence
     from gsat.data.maps import MapBagWriter, save_map_npz, save_nav2_map
+    from gsat.data.sources import open_scans
     from gsat.mapping import map_frames, world_grid_for
     from gsat.viz.maps import save_map_png
 
     cfg = _config(args)
+    topic_opts = {"cloud_topic": args.cloud_topic, "odom_topic": args.odom_topic, "tf_parent": args.tf_parent,
+                  "tf_child": args.tf_child}
+    if args.bag and (args.data or args.seq):
+        raise CommandError("give either --data DIR --seq S or --bag BAG, not both")
+    if not args.bag and not (args.data and args.seq):
+        raise CommandError("needs a folder sequence (--data DIR --seq S) or a bag (--bag BAG)")
+    if not args.bag and any(topic_opts.values()):
+        raise CommandError("--cloud-topic/--odom-topic/--tf-parent/--tf-child need --bag")
     grid = Grid.centered(args.range, args.range, cfg.grid.resolution)
     if args.method == "gsat":
         from gsat.export import make_predictor
@@ -272,27 +280,31 @@ def cmd_map(args) -> int:
 
         predictor = make_baseline_predictor(args.method, grid, cfg, Path(args.checkpoint) if args.checkpoint else None,
                                             args.preset)
-    seq = open_sequence(Path(args.data), args.seq)
+    if args.bag:
+        seq = open_scans(bag=Path(args.bag), every=args.every, max_pose_gap=cfg.data.max_pose_gap, **topic_opts)
+    else:
+        seq = open_scans(Path(args.data), args.seq, every=args.every)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    frames = (seq[i] for i in range(0, len(seq), args.every))
     world = world_grid_for(seq.poses, grid)
     bag_path = out / ("maps.bag" if args.ros1 else "maps")
     with MapBagWriter(bag_path, version=1 if args.ros1 else 2) as writer:
         def on_scan(frame, local):
-            writer.add(local, int(round(frame.stamp * 1e9)), pose=frame.pose, points=None)
+            writer.add(local, seq.stamp_ns(frame), pose=frame.pose, points=None)
 
-        fused = map_frames(frames, predictor, world, on_scan, progress=True, total=(len(seq) + args.every - 1)
-                           // args.every)
+        fused = map_frames(iter(seq), predictor, world, on_scan, progress=True, total=len(seq))
         world_map = fused.local_map()
-        writer.add_world(world_map, int(round(seq.times[-1] * 1e9)), trajectory=np.asarray(fused.trajectory))
+        writer.add_world(world_map, int(seq.stamps_ns[-1]), trajectory=np.asarray(fused.trajectory))
     traj = np.asarray(fused.trajectory)[:, :2]
     save_map_npz(out / "world.npz", world_map)
     save_nav2_map(out / "world_nav2.png", out / "world_nav2.yaml", world_map)
     save_map_png(out / "world.png", world_map, ("traversability", "anomaly", "elevation"), trajectory=traj,
-                 title=f"{args.method}: sequence {seq.name}")
+                 title=f"{args.method}: {'bag' if args.bag else 'sequence'} {seq.name}")
     summary = {"scans": len(fused.trajectory), "world_grid": [world.nx, world.ny], "out": str(out),
-               "bag": str(bag_path), "observed_cells": int(world_map.observed.sum())}
+               "bag": str(bag_path), "observed_cells": int(world_map.observed.sum()), "source": seq.info["path"]}
+    if args.bag:
+        summary.update({k: seq.info[k] for k in ("cloud_topic", "odom_topic", "tf_parent", "pose_source", "clouds")})
+        summary.update({f"skipped_{k}": v for k, v in seq.info["skipped"].items()})
     print(json.dumps(summary, indent=2))
     _write_json(args.json, summary)
     return 0
@@ -486,15 +498,22 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(func=cmd_ablate)
 
-    p = sub.add_parser("map", help="local and fused traversability maps of a sequence (PNG, npz, nav2, bag)",
-                       epilog="example: gsat map --checkpoint runs/a/best.pt --data sim/ --seq 02 --out maps/")
+    p = sub.add_parser("map", help="local and fused traversability maps of a sequence or bag (PNG, npz, nav2, bag)",
+                       epilog="examples: gsat map --checkpoint runs/a/best.pt --data sim/ --seq 02 --out maps/\n"
+                              "          gsat map --checkpoint runs/a/best.pt --bag drive1.bag --out maps/",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", help="GSAT RUN/best.pt, or a LeSTA checkpoint with --method lesta")
     p.add_argument("--onnx", help="an exported ONNX model (with --backend onnx)")
     p.add_argument("--method", choices=["gsat", "dem-trav", "lesta"], default="gsat")
     p.add_argument("--backend", choices=["torch", "onnx"], default="torch")
     p.add_argument("--preset", default="wheeled", help="DEM-Trav thresholds for --method dem-trav")
-    p.add_argument("--data", required=True, help="folder dataset")
-    p.add_argument("--seq", required=True)
+    p.add_argument("--data", help="folder dataset (with --seq; or map a bag with --bag)")
+    p.add_argument("--seq", help="sequence of --data")
+    p.add_argument("--bag", help="map a ROS 1 .bag or ROS 2 bag folder (sqlite3 / mcap) directly, posed as by convert")
+    p.add_argument("--cloud-topic", help="PointCloud2 topic of --bag (default: the only one)")
+    p.add_argument("--odom-topic", help="Odometry topic of --bag (default: the only one, unless --tf-parent)")
+    p.add_argument("--tf-parent", help="pose --bag's clouds from /tf: world frame of the chain (e.g. map)")
+    p.add_argument("--tf-child", help="sensor frame of the TF chain (default: the cloud's frame_id)")
     p.add_argument("--out", required=True)
     p.add_argument("--range", type=float, default=8.0, help="local map side [m] (paper: 8 m)")
     p.add_argument("--every", type=int, default=1, help="use every N-th scan")

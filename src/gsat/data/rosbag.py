@@ -680,6 +680,39 @@ def _require_topic(reader, paths, topic: str, role: str, types: Iterable[str]) -
     return conns
 
 
+def _only_topic(reader, paths, msgtype: str, option: str) -> str | None:
+    """The one topic carrying msgtype (None when there is none); DataError when several do."""
+    topics = sorted({c.topic for c in reader.connections if c.msgtype == msgtype})
+    if len(topics) > 1:
+        raise DataError(f"{_names(paths)}: several {msgtype} topics ({', '.join(topics)}); choose one with {option}")
+    return topics[0] if topics else None
+
+
+def detect_topics(paths: Path | str | Sequence[Path | str], cloud_topic: str | None = None,
+                  odom_topic: str | None = None, tf_parent: str | None = None) -> dict[str, str | None]:
+    """Fill in the topics `read_bag` needs from the bag's connections: {cloud_topic, odom_topic, tf_parent}.
+
+    cloud_topic: given, else the only sensor_msgs/PointCloud2 topic. Poses: odom_topic or tf_parent as
+    given, else the only nav_msgs/Odometry topic. DataError (naming the bag and the topics present) when
+    a topic cannot be chosen: none or several of a kind, or no odometry and no --tf-parent.
+    """
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    paths = [_resolve_bag_path(p) for p in paths]
+    with _Reader(paths) as reader:
+        if cloud_topic is None:
+            cloud_topic = _only_topic(reader, paths, POINTCLOUD2, "--cloud-topic")
+            if cloud_topic is None:
+                raise DataError(f"{_names(paths)}: no {POINTCLOUD2} topic; topics present: {_topics_listing(reader)}")
+        if odom_topic is None and tf_parent is None:
+            odom_topic = _only_topic(reader, paths, ODOMETRY, "--odom-topic")
+            if odom_topic is None:
+                raise DataError(
+                    f"{_names(paths)}: no poses: no {ODOMETRY} topic; pass --tf-parent FRAME to pose the clouds "
+                    f"from /tf (topics present: {_topics_listing(reader)})"
+                )
+    return {"cloud_topic": cloud_topic, "odom_topic": odom_topic, "tf_parent": tf_parent}
+
+
 @dataclass
 class _Collected:
     """What the first pass gathers (small arrays only)."""
@@ -762,7 +795,12 @@ class BagSequence:
         return len(self.stamps_ns)
 
     def __iter__(self) -> Iterator[Frame]:
-        pending = {int(s): i for i, s in enumerate(self.stamps_ns)}  # stamp [ns] -> scan index
+        return self.frames()
+
+    def frames(self, indices: Iterable[int] | None = None) -> Iterator[Frame]:
+        """Stream the usable scans (or only those at `indices`) in bag order; clouds of others are not decoded."""
+        chosen = range(len(self.stamps_ns)) if indices is None else indices
+        pending = {int(self.stamps_ns[i]): int(i) for i in chosen}  # stamp [ns] -> scan index
         with _Reader(self.paths) as reader:
             conns = [c for c in reader.connections if c.topic == self.cloud_topic]
             for conn, _, raw in reader.messages(connections=conns):
@@ -782,6 +820,8 @@ class BagSequence:
                     meas_vel=None if self.meas_vel is None else self.meas_vel[i],
                     index=i,
                 )
+                if not pending:  # every wanted scan delivered: the rest of the bag need not be read
+                    break
         if pending:
             log.warning(
                 "%s: %d usable scans were not found again on %s", _names(self.paths), len(pending), self.cloud_topic
