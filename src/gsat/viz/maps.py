@@ -138,6 +138,15 @@ def save_map_png(path: str | Path, local_map: LocalMap, layers: Sequence[str] = 
     return _save(fig, path, dpi)
 
 
+def _panel_title(name: str, local_map: LocalMap, layer: str) -> str:
+    """Panel title: the name, and for traversability the share of known cells that are traversable."""
+    vals = np.asarray(getattr(local_map, layer), np.float32)
+    known = np.isfinite(vals)
+    if layer != "traversability" or not known.any():
+        return name
+    return f"{name}: {100 * np.mean(vals[known] >= 0.5):.0f} % of {int(known.sum())} known cells traversable"
+
+
 def save_methods_png(path: str | Path, maps: Mapping[str, LocalMap], layer: str = "traversability",
                      trajectory: np.ndarray | None = None, title: str = "", sensor: bool = False,
                      dpi: int = 110) -> Path:
@@ -154,15 +163,85 @@ def save_methods_png(path: str | Path, maps: Mapping[str, LocalMap], layer: str 
     image = None
     for i, (ax, name) in enumerate(zip(axes, names, strict=True)):
         m = maps[name]
-        vals = np.asarray(getattr(m, layer), np.float32)
-        known = np.isfinite(vals)
-        extra = ""
-        if layer == "traversability" and known.any():
-            extra = f": {100 * np.mean(vals[known] >= 0.5):.0f} % of {int(known.sum())} known cells traversable"
-        image = draw_map(ax, m, layer, trajectory, title=f"{name}{extra}", norm=norm, sensor=sensor, legend=i == 0)
+        image = draw_map(ax, m, layer, trajectory, title=_panel_title(name, m, layer), norm=norm, sensor=sensor,
+                         legend=i == 0)
         if i:
             ax.set_ylabel("")
     _colorbar(fig, image, list(axes), layer)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return _save(fig, path, dpi)
+
+
+CLASS_COLOURS = ("#ffffff", "#d7b377", "#a5d66f", "#3fa796", "#1e5631", "#4a4a8a", "#7b3f00", "#e377c2")
+
+
+def draw_classes(ax, codes: np.ndarray, grid, names: Sequence[str], trajectory: np.ndarray | None = None,
+                 title: str = "") -> None:
+    """Draw a class raster (nx, ny) (0 = other, 1 + index in names, NaN unknown) with a legend of the classes."""
+    n = len(names) + 1
+    colours = [CLASS_COLOURS[i % len(CLASS_COLOURS)] for i in range(n)]
+    cmap = ListedColormap(colours).with_extremes(bad=UNKNOWN_GREY)
+    extent = (grid.x_min, grid.x_max, grid.y_min, grid.y_max)
+    ax.imshow(np.ma.masked_invalid(np.asarray(codes, np.float32).T), origin="lower", extent=extent, cmap=cmap,
+              norm=BoundaryNorm(np.arange(n + 1) - 0.5, n), interpolation="nearest")
+    if trajectory is not None and len(trajectory):
+        xy = np.asarray(trajectory, dtype=np.float64)[:, :2]
+        ax.plot(xy[:, 0], xy[:, 1], "-", color="#1f4e9c", lw=1.6)
+    present = set(np.unique(codes[np.isfinite(codes)]).astype(int))
+    labels = ["other", *names]
+    handles = [Patch(facecolor=colours[i], edgecolor="0.3", label=labels[i]) for i in range(n) if i in present]
+    if handles:
+        ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.85)
+    ax.set_xlim(grid.x_min, grid.x_max)
+    ax.set_ylim(grid.y_min, grid.y_max)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_title(title, fontsize=9)
+
+
+def save_methods_grid_png(path: str | Path, rows: Mapping[str, Mapping[str, LocalMap]], layer: str = "traversability",
+                          trajectories: Mapping[str, np.ndarray] | None = None, title: str = "",
+                          classes: Mapping[str, np.ndarray] | None = None, class_names: Sequence[str] = (),
+                          dpi: int = 100) -> Path:
+    """PNG of several datasets' method maps: one row per dataset (e.g. platform), the methods side by side.
+
+    rows: {row name: {panel name: map}}; every panel of a row shares its grid extent, all panels one colour
+    scale; trajectories: {row name: (K, >=2) positions [m] in that row's map frame}; classes: {row name:
+    class raster (nx, ny) on that row's grid, see `draw_classes`}, drawn as a last panel.
+    """
+    rows = {r: panels for r, panels in rows.items() if panels}
+    if not rows:
+        raise ValueError("save_methods_grid_png needs at least one map")
+    classes = classes or {}
+    values = np.concatenate([np.asarray(getattr(m, layer), np.float32).ravel() for p in rows.values()
+                             for m in p.values()])
+    _, norm, _, _ = _style(layer, values)
+    ncols = max(len(p) + (r in classes) for r, p in rows.items())
+    aspects = [(g.y_max - g.y_min) / max(g.x_max - g.x_min, 1e-9)
+               for g in (next(iter(p.values())).grid for p in rows.values())]
+    height = sum(4.0 * min(max(a, 0.5), 2.0) + 0.5 for a in aspects) + 0.6
+    fig = Figure(figsize=(4.6 * ncols + 0.8, height), layout="constrained")
+    axes = fig.subplots(len(rows), ncols, squeeze=False)
+    image = None
+    for r, (row, panels) in enumerate(rows.items()):
+        traj = (trajectories or {}).get(row)
+        for c, ax in enumerate(axes[r]):
+            if c == len(panels) and row in classes:
+                draw_classes(ax, classes[row], next(iter(panels.values())).grid, class_names, traj,
+                             title=f"{row}: terrain classes (world truth)")
+                continue
+            if c >= len(panels):
+                ax.set_axis_off()
+                continue
+            name = list(panels)[c]
+            m = panels[name]
+            image = draw_map(ax, m, layer, traj, title=_panel_title(f"{row}: {name}", m, layer), norm=norm,
+                             legend=r == 0 and c == 0)
+            if c:
+                ax.set_ylabel("")
+    methods_axes = [ax for r, p in enumerate(rows.values()) for ax in axes[r][: len(p)]]
+    _colorbar(fig, image, methods_axes, layer)
     if title:
         fig.suptitle(title, fontsize=11)
     return _save(fig, path, dpi)
