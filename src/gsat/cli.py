@@ -204,6 +204,19 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    """GSAT, DEM-Trav and LeSTA side by side on the same cells of each dataset: one table, maps figure."""
+    from gsat.compare import compare, dataset_specs
+
+    specs = dataset_specs(args.data, args.gsat, args.lesta, args.cache, args.dem_trav_preset)
+    result = compare(specs, _config(args), slope_deg=args.slope_deg, json=Path(args.json) if args.json else None,
+                     md=Path(args.md) if args.md else None, png=Path(args.png) if args.png else None)
+    print(result["table"], end="")
+    for kind, path in result["files"].items():
+        print(f"{kind}: {path}")
+    return 0
+
+
 def cmd_baseline_dem_trav(args) -> int:
     """DEM-Trav layers of an elevation layer read from a grid_map GridMap bag."""
     from gsat.baselines.dem_trav import dem_trav_from_bag, dem_trav_preset, params_with_overrides
@@ -453,6 +466,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the metrics here (flat JSON)")
     _common(p)
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("compare", help="GSAT, DEM-Trav and LeSTA side by side: one table, per-class shares, maps",
+                       epilog="example: gsat compare --data wheeled=sim/wheeled:02 --data legged=sim/legged:02 "
+                              "--gsat wheeled=runs/w/best.pt --gsat legged=runs/l/best.pt --lesta wheeled=runs/w/"
+                              "lesta.pt --lesta legged=runs/l/lesta.pt --md cmp.md --json cmp.json --png cmp.png")
+    p.add_argument("--data", action="append", default=[], metavar="NAME=DIR[:SEQS]",
+                   help="a simulated dataset (folder or cache) and its evaluation sequences (default: all); NAME is "
+                        "the platform (its gt_NAME raster and DEM-Trav preset); repeatable")
+    p.add_argument("--gsat", action="append", default=[], metavar="NAME=CKPT", help="GSAT checkpoint of a dataset")
+    p.add_argument("--lesta", action="append", default=[], metavar="NAME=CKPT", help="LeSTA checkpoint of a dataset")
+    p.add_argument("--dem-trav-preset", action="append", default=[], metavar="NAME=PRESET",
+                   help="DEM-Trav thresholds (default: the dataset's NAME)")
+    p.add_argument("--cache", action="append", default=[], metavar="NAME=DIR",
+                   help="where a folder dataset is prepared (default: DIR/.gsat-cache)")
+    p.add_argument("--slope-deg", type=float, default=10.0, help="terrain steeper than this [deg] is class 'slope'")
+    p.add_argument("--json", help="write the flat results here")
+    p.add_argument("--md", help="write the table here (Markdown)")
+    p.add_argument("--png", help="write the methods' fused maps side by side here (one row per dataset)")
+    _common(p)
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("baseline", help="the baselines: DEM-Trav (rule-based) and LeSTA (self-training)")
     bsub = p.add_subparsers(dest="baseline", metavar="METHOD")
