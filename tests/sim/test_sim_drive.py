@@ -112,6 +112,22 @@ def test_legged_operator_leaves_the_trail_for_low_bushes():
     assert (~world.terrain.on_trail[ix, iy]).mean() > 0.05
 
 
+def test_wheeled_operator_crosses_open_grass_it_can_drive():
+    from gsat.sim.platform import GRASS_VEG
+
+    cfg = sim_config("trail", ["world.size=60", "drive.grass_share=0.8"], "wheeled")
+    world = build_world("trail", 3, cfg)
+    run = drive(world, "wheeled", cfg, 600, route_seed=2)
+    ix, iy = nearest_cell(world.grid, run.base[:, :2])
+    assert run.route.excursions > 0
+    off = ~world.terrain.on_trail[ix, iy]
+    assert off.mean() > 0.05  # it leaves the trail ...
+    veg = world.rasters["veg_kind"][ix, iy][off]
+    assert (veg == GRASS_VEG).mean() > 0.3  # ... onto grass (or bare ground), never into bushes
+    assert np.isin(veg, (0, GRASS_VEG)).mean() > 0.95
+    assert np.median(world.rasters["gt_wheeled"][ix, iy][off]) > 0.8  # that it drives well
+
+
 def test_drift_perturbs_recorded_poses_only():
     cfg = sim_config("trail", ["world.size=40", "drive.drift=0.05", "drive.drift_yaw_deg=0.5"], "wheeled")
     world = build_world("trail", 1, cfg)

@@ -221,7 +221,8 @@ class DriveConfig:
     goal_spacing: float = 8.0  # [m] between route goals along the trail
     side_offset: float = 0.3  # preferred lateral offset, share of the half width of the trail
     side_keep: float = 0.85  # probability that a goal lies on the preferred side
-    excursion_share: float = 0.5  # legged: share of goals in low bushes / rough patches off trail
+    excursion_share: float = 0.5  # legged: share of goals in low bushes / rough patches / grass off trail
+    grass_share: float = 0.35  # wheeled: share of goals on open grass beside the trail (RELLIS-like driving)
     plan_resolution: float = 0.4  # [m] planning grid
     drift: float = 0.0  # SLAM drift: translation random walk [m per sqrt(m) travelled]
     drift_yaw_deg: float = 0.0  # [deg per sqrt(m)] heading random walk

@@ -1,8 +1,10 @@
 """Operator routes: biased goals along the main trail, shortest paths on a platform cost raster.
 
 The operator drives the main loop in one direction (chosen by the route seed), keeping mostly to
-one side of the trail; the legged operator also sends a share of its goals into low bushes and
-rough ground beside the trail. Paths between goals are Dijkstra shortest paths on an 8-connected
+one side of the trail. Both operators leave the trail for a share of their goals, as a human operator of
+an off-road platform does: the wheeled one onto open grass it can drive on, the legged one into low
+bushes, rough ground and grass. Without such experience no self-supervised method can learn that grass,
+labelled normal by the ontology, is traversable. Paths between goals are Dijkstra shortest paths on an 8-connected
 planning grid whose cells keep `radius` clearance to every cell the platform cannot enter.
 """
 
@@ -17,7 +19,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from gsat.bev import Grid
 from gsat.sim.config import DriveConfig
-from gsat.sim.platform import LOW_BUSH_VEG, PlatformModel
+from gsat.sim.platform import GRASS_VEG, LOW_BUSH_VEG, PlatformModel
 from gsat.sim.terrain import POINT_STEP, bilinear, cell_centres, resample_polyline
 
 ROUTE_STEP = 0.1  # [m] spacing of route points
@@ -139,20 +141,20 @@ def smooth_path(points: np.ndarray, planner: Planner, radius: float, window: flo
     return np.where(ok[:, None], sm, pts)
 
 
-def excursion_goal(world, planner: Planner, anchor: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
-    """A reachable cell in low bushes or rough ground 2-10 m from `anchor` (legged), or None."""
+def excursion_goal(world, planner: Planner, anchor: np.ndarray, rng: np.random.Generator,
+                   legged: bool = True) -> np.ndarray | None:
+    """A reachable off-trail cell 2-10 m from `anchor`, or None: low bushes, rough ground or grass (legged),
+    open grass the platform drives on well (wheeled)."""
     g = world.grid
     r = world.rasters
     X, Y = cell_centres(g)
     d = np.hypot(X - anchor[0], Y - anchor[1])
-    rough = world.factors.rho > 0.02
-    cand = (
-        planner.allowed
-        & (planner.clearance >= 0.8)
-        & (d > 2.0)
-        & (d < 10.0)
-        & ((r["veg_kind"] == LOW_BUSH_VEG) | rough)
-    )
+    grass = (r["veg_kind"] == GRASS_VEG) & ~world.terrain.on_trail
+    if legged:
+        kind = (r["veg_kind"] == LOW_BUSH_VEG) | (world.factors.rho > 0.02) | grass
+    else:
+        kind = grass & (r["gt_wheeled"] >= 0.9)
+    cand = planner.allowed & (planner.clearance >= 0.8) & (d > 2.0) & (d < 10.0) & kind
     flat = np.flatnonzero(cand)
     if len(flat) == 0:
         return None
@@ -187,8 +189,9 @@ def plan_route(world, model: PlatformModel, cfg: DriveConfig, rng: np.random.Gen
     while total < length and misses < 12:
         k = (k + direction * step) % m
         goal = None
-        if model.name == "legged" and rng.random() < cfg.excursion_share:
-            goal = excursion_goal(world, planner, loop.points[k], rng)
+        share = cfg.excursion_share if model.name == "legged" else cfg.grass_share
+        if rng.random() < share:
+            goal = excursion_goal(world, planner, loop.points[k], rng, legged=model.name == "legged")
         off_trail = goal is not None
         goal = trail_goal(k) if goal is None else goal
         path = shortest_path(planner, pos, goal, factor)
