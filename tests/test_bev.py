@@ -13,6 +13,7 @@ from gsat.bev import (
     Grid,
     _sort_by_cell,
     crop_points,
+    pillar_points,
     pillarize,
     point_counts,
     project_labels,
@@ -269,6 +270,29 @@ def test_permuted_cloud_gives_the_same_pillars_bit_for_bit():
     np.testing.assert_array_equal(a.features, b.features)
     np.testing.assert_array_equal(a.coords, b.coords)
     np.testing.assert_array_equal(a.counts, b.counts)
+
+
+def test_pillar_points_hold_the_kept_points_and_statistics_of_all_points():
+    rng = np.random.default_rng(13)
+    grid = Grid.centered(3.0, 3.0, 0.15)
+    cloud = np.concatenate([off_boundary_cloud(rng, grid, 500), off_boundary_cloud(rng, grid, 200, cells=[(3, 9)])])
+    pp = pillar_points(cloud, grid, seed=2)
+    pil = pillarize(cloud, grid, seed=2)
+    np.testing.assert_array_equal(pp.padded().features, pil.features)
+    assert pp.points.shape == (3, int(pp.counts.sum())) and pp.counts.max() == M
+    starts = np.cumsum(pp.counts) - pp.counts
+    for p in range(len(pp.counts)):  # kept points = the tensor's first columns; statistics over all points
+        k = pp.counts[p]
+        np.testing.assert_array_equal(pp.points[:, starts[p]:starts[p] + k].T, pil.features[p, :k, :3])
+        ix, iy = pp.coords[p]
+        inside = (np.floor((cloud[:, 0] - grid.x_min) / grid.resolution) == ix) & (
+            np.floor((cloud[:, 1] - grid.y_min) / grid.resolution) == iy)
+        z = cloud[inside, 2]
+        assert pp.z_max[p] == z.max()
+        np.testing.assert_allclose(pp.offsets[p, 2:], [-z.mean(), z.std()], atol=1e-6)
+    np.testing.assert_array_equal(pp.cell_index(), pp.coords[:, 0].astype(np.int64) * grid.ny + pp.coords[:, 1])
+    empty = pillar_points(np.zeros((0, 3), np.float32), grid)
+    assert empty.points.shape == (3, 0) and empty.padded().features.shape == (0, M, N_FEATURES)
 
 
 def test_subset_is_roughly_uniform():

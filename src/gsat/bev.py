@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -115,6 +116,20 @@ def point_ranks(xyz_bits: np.ndarray, salt: int) -> np.ndarray:
     return h
 
 
+@lru_cache(maxsize=64)
+def _seed_salt(seed: int) -> int:
+    return int(np.random.default_rng(seed).bit_generator.random_raw())
+
+
+def _salt(seed: int | np.random.Generator | None) -> int:
+    """The 64-bit salt of `point_ranks`: the first raw draw of the seed's generator (cached for int seeds)."""
+    if isinstance(seed, np.random.Generator):
+        return int(seed.bit_generator.random_raw())
+    if seed is None:
+        return int(np.random.default_rng().bit_generator.random_raw())
+    return _seed_salt(int(seed))
+
+
 def _sort_by_cell(
     key: np.ndarray, idx: np.ndarray, n_cells: int, n_points: int, rng: np.random.Generator | None,
     rank: np.ndarray | None = None,
@@ -147,15 +162,21 @@ def _sort_by_cell(
     return word.view(np.intp), keys
 
 
-def _pillar_sums(pts: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+def _pillar_sums(pts: np.ndarray, starts: np.ndarray, counts: np.ndarray, keys: np.ndarray | None = None,
+                 n_cells: int = 0) -> np.ndarray:
     """Float64 sums (4, P) of x_l, y_l, z, z^2 over pillars (starts, counts (P,)), from float32 rows (3, n).
 
-    float32 z squared is exact in float64, so E[z^2] - E[z]^2 only loses ~1e-15 m^2.
+    float32 z squared is exact in float64, so E[z^2] - E[z]^2 only loses ~1e-15 m^2. With the sorted cell
+    keys (n,) of a small grid (n_cells cells) the bincounts go straight to cells (no pillar-id array).
     """
     n_pil = len(starts)
     if pts.shape[1] < 8 * n_pil:  # many tiny pillars: bincount (cost per point) beats reduceat (per segment)
-        pid = np.repeat(np.arange(n_pil), counts)  # (n,) pillar of each sorted point
         rows = [*pts, np.square(pts[2], dtype=np.float64)]
+        if keys is not None and n_cells <= 4 * pts.shape[1]:  # same order of additions: the same sums
+            keys = keys.astype(np.intp)
+            cells = keys[starts]
+            return np.stack([np.bincount(keys, row, n_cells)[cells] for row in rows])
+        pid = np.repeat(np.arange(n_pil), counts)  # (n,) pillar of each sorted point
         return np.stack([np.bincount(pid, row, n_pil) for row in rows])
     p64 = np.empty((4, pts.shape[1]))  # reduceat is fastest on float64 input
     p64[:3] = pts
@@ -163,33 +184,97 @@ def _pillar_sums(pts: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.
     return np.add.reduceat(p64, starts, axis=1)
 
 
-def pillarize(
+@dataclass
+class PillarPoints:
+    """A pillarized scan without padding: the kept points of every pillar and the per-pillar statistics.
+
+    `padded()` gives the `Pillars` tensor of eq. 4; inference can skip it (`FusedGSATNet` encodes these
+    directly), and the map layers take the highest point per cell from `z_max`.
+    """
+
+    points: np.ndarray  # (3, K) float32 x_l, y_l, z [m] of the kept points, pillar-major, K = counts.sum()
+    counts: np.ndarray  # (P,) int32 kept points per pillar (1..M)
+    coords: np.ndarray  # (P, 2) int32 [ix, iy], ordered by linear index ix * ny + iy
+    offsets: np.ndarray  # (P, 4) float32 [-mean x_l, -mean y_l, -mean z, sigma_z] [m] over all points of the pillar
+    z_max: np.ndarray  # (P,) float32 highest z [m] of all points of the pillar (before the cap to M)
+    grid: Grid
+    max_points: int
+    _cells: np.ndarray | None = field(default=None, repr=False)  # (P,) int64 linear index, see `cell_index`
+
+    def padded(self) -> Pillars:
+        """The zero-padded pillar tensor (P, M, 7) of eq. 4: [x_l, y_l, z, x_l - mean, y_l - mean, z - mean, sigma]."""
+        from scipy.linalg.blas import sgemm  # local: keeps `import gsat.bev` light
+
+        m, n_pil = self.max_points, len(self.counts)
+        if n_pil == 0:
+            return Pillars(np.zeros((0, m, N_FEATURES), np.float32), self.coords, self.counts, self.grid)
+        table = np.zeros((n_pil, N_FEATURES), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0]
+        table[:, 3:] = self.offsets
+        counts = self.counts.astype(np.int64)
+        kept_start = np.cumsum(counts) - counts  # (P,) first kept point of each pillar
+        kpid = np.repeat(np.arange(n_pil), counts)  # (K,) pillar of each kept point
+        slot = (np.arange(0, n_pil * m, m) - kept_start)[kpid]  # kept point j of pillar p -> row p * M + j
+        slot += np.arange(len(kpid))
+        # Rows (K, 7) = table[kpid] + [xl yl z] @ _SPREAD by BLAS (exact: products with 1 and 0), in blocks
+        # small enough that OpenBLAS stays on this thread (its spinning helpers stall a loaded machine).
+        pts = self.points
+        feat = np.take(table, kpid, axis=0)
+        for i in range(0, len(kpid), _BLAS_ROWS):
+            blk = slice(i, i + _BLAS_ROWS)
+            sgemm(1.0, _SPREAD.T, pts[:, blk].T, beta=1.0, c=feat[blk].T, trans_b=1, overwrite_c=1)
+        features = np.zeros((n_pil, m, N_FEATURES), dtype=np.float32)
+        row = np.dtype((np.void, 4 * N_FEATURES))  # one 28-byte feature row, scattered as a unit
+        np.put(features.view(row).reshape(-1), slot, feat.view(row).reshape(-1))
+        return Pillars(features=features, coords=self.coords, counts=self.counts, grid=self.grid)
+
+    def slot_order(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Slot-major layout of the kept points: rows (K,) of `points`, pillars by count (P,), widths (S,).
+
+        Slot j lists point j of every pillar holding more than j points, the pillars in `by_count` order
+        (descending count), so slot j holds the first widths[j] pillars of `by_count`: a max over each
+        pillar's points becomes S <= M maxima over contiguous prefixes (no per-segment loop).
+        """
+        c = self.counts
+        key = (self.max_points - c).astype(np.uint8 if self.max_points < 256 else np.int64)
+        by_count = np.argsort(key, kind="stable")  # (P,) radix sort of a uint8 key
+        widths = np.cumsum(np.bincount(c, minlength=self.max_points + 1)[::-1])[::-1][1:]  # (M,) count > j
+        widths = widths[widths > 0]  # (S,)
+        first = (np.cumsum(c) - c)[by_count]  # (P,) row of each pillar's first point, by count
+        rows = np.concatenate([first[:w] + j for j, w in enumerate(widths)])  # (K,) one block per slot
+        return rows, by_count, widths
+
+    def cell_index(self) -> np.ndarray:
+        """Linear cell index (P,) int64 ix * ny + iy of the pillars."""
+        if self._cells is None:
+            self._cells = self.coords[:, 0].astype(np.int64) * self.grid.ny + self.coords[:, 1]
+        return self._cells
+
+
+def pillar_points(
     points: np.ndarray,
     grid: Grid,
     z_min: float = -2.0,
     z_max: float = 2.0,
     max_points: int = 32,
     seed: int | np.random.Generator | None = 0,
-) -> Pillars:
-    """Crop points (N, >=3) and build the pillar tensor of eq. 4; a seeded random subset above M.
+) -> PillarPoints:
+    """Crop points (N, >=3) to the grid and z range, group them into pillars, keep a seeded random subset of M.
 
-    Pillar means and sigma_z are taken over all points of the pillar, before the cap to M. The subset
+    Pillar means, sigma_z and z_max are taken over all points of the pillar, before the cap to M. The subset
     (and the order of the points in a pillar) depends on the seed and on the points, not on their order
     in the input: a permuted cloud gives the same pillars bit for bit (`point_ranks`).
     """
-    from scipy.linalg.blas import sgemm  # local: keeps `import gsat.bev` light
-
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     m = int(max_points)
     nx, ny, res = grid.nx, grid.ny, grid.resolution
     n_cells = nx * ny
     pts = np.array(np.asarray(points)[:, :3].T, dtype=np.float32, order="C")  # (3, N) own copy: x, y, z [m]
     x, y, z = pts
-    idx = np.flatnonzero(crop_points(pts.T, grid, z_min, z_max))  # (n,) points kept
+    keep = crop_points(pts.T, grid, z_min, z_max)  # (N,)
+    idx = np.flatnonzero(keep)  # (n,) points kept
     n = len(idx)
     if n == 0:
-        return Pillars(np.zeros((0, m, N_FEATURES), np.float32), np.zeros((0, 2), np.int32),
-                       np.zeros(0, np.int32), grid)
+        return PillarPoints(np.zeros((3, 0), np.float32), np.zeros(0, np.int32), np.zeros((0, 2), np.int32),
+                            np.zeros((0, 4), np.float32), np.zeros(0, np.float32), grid, m)
 
     # Cell index as in Grid.cell_index (float32), capped against rounding just below x_max. Only the
     # cropped points' keys are used, so garbage (and silenced warnings) from NaN or far points do not matter.
@@ -215,8 +300,10 @@ def pillarize(
         y -= fy
 
     # Random order within a cell from the points' own bits (x_l, y_l, z): independent of the input order.
-    rank = point_ranks(np.take(pts.view(np.uint32), idx, axis=1), int(rng.bit_generator.random_raw()))
-    order, keys = _sort_by_cell(key[idx], idx, n_cells, len(x), None, rank)  # (n,), (n,)
+    everything = n == len(x)  # already cropped (the mapping path): no gathers
+    bits = pts.view(np.uint32) if everything else np.take(pts.view(np.uint32), idx, axis=1)  # (3, n)
+    rank = point_ranks(bits, _salt(seed))
+    order, keys = _sort_by_cell(key if everything else key[idx], idx, n_cells, len(x), None, rank)  # (n,), (n,)
     first = np.empty(n, dtype=bool)
     first[0] = True
     np.not_equal(keys[1:], keys[:-1], out=first[1:])
@@ -225,47 +312,50 @@ def pillarize(
     counts = np.diff(starts, append=n)  # (P,) points per pillar before the cap
 
     pts = np.take(pts, order, axis=1)  # (3, n) x_l, y_l, z sorted by pillar
-    mean = _pillar_sums(pts, starts, counts) / counts  # (4, P) means of x_l, y_l, z [m] and z^2 [m^2]
+    small = n_cells <= 4 * n  # dense per-cell arrays are cheaper than per-pillar bookkeeping
+    mean = _pillar_sums(pts, starts, counts, keys if small else None, n_cells) / counts  # (4, P) x_l, y_l, z, z^2
     var_z = np.maximum(mean[3] - mean[2] ** 2, 0.0)  # (P,) population variance of z [m^2]
-    table = np.zeros((n_pil, N_FEATURES), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0]
-    table[:, 3:6] = -mean[:3].T  # minus the mean offsets from the cell centre and the mean z [m]
-    table[:, 6] = np.sqrt(var_z)
-
-    # The first min(count, M) sorted points of each pillar are kept (a random subset: random order in a
-    # cell); kept point j of pillar p goes to row p * M + j of the (P * M, 7) feature matrix.
-    kept_counts = np.minimum(counts, m)  # (P,)
-    row0 = np.arange(0, n_pil * m, m)  # (P,) first feature row of each pillar
-    if counts.max() <= m:
-        kpid = np.repeat(np.arange(n_pil), counts)  # (n,) pillar of each (kept) point
-        slot = (row0 - starts)[kpid]
-        slot += np.arange(n)
-    else:
-        kept_start = np.cumsum(kept_counts) - kept_counts  # (P,) first kept point of each pillar
-        kpid = np.repeat(np.arange(n_pil), kept_counts)  # (n_kept,) pillar of each kept point
-        rank = np.arange(len(kpid))
-        slot = (row0 - kept_start)[kpid] + rank
-        pts = np.take(pts, (starts - kept_start)[kpid] + rank, axis=1)  # (3, n_kept)
-
-    # Rows (n_kept, 7) = table[kpid] + [xl yl z] @ _SPREAD by BLAS (exact: products with 1 and 0), in
-    # blocks small enough that OpenBLAS stays on this thread (its spinning helpers stall a loaded machine).
-    feat = np.take(table, kpid, axis=0)
-    for i in range(0, len(kpid), _BLAS_ROWS):
-        blk = slice(i, i + _BLAS_ROWS)
-        sgemm(1.0, _SPREAD.T, pts[:, blk].T, beta=1.0, c=feat[blk].T, trans_b=1, overwrite_c=1)
-    features = np.zeros((n_pil, m, N_FEATURES), dtype=np.float32)
-    row = np.dtype((np.void, 4 * N_FEATURES))  # one 28-byte feature row, scattered as a unit
-    np.put(features.view(row).reshape(-1), slot, feat.view(row).reshape(-1))
-
+    offsets = np.empty((n_pil, 4), dtype=np.float32)
+    offsets[:, :3] = -mean[:3].T  # minus the mean offsets from the cell centre and the mean z [m]
+    offsets[:, 3] = np.sqrt(var_z)
     cells = keys[starts].astype(np.int64)  # (P,) linear cell index
+    if small:  # ufunc.at on a dense cell array: ~3x faster than reduceat over many tiny segments
+        top = np.full(n_cells, -np.inf, dtype=np.float32)
+        np.maximum.at(top, keys.astype(np.intp), pts[2])
+        top = top[cells]  # (P,) highest z [m]
+    else:
+        top = np.maximum.reduceat(pts[2], starts)
+
+    # The first min(count, M) sorted points of each pillar are kept (a random subset: random order in a cell).
+    kept_counts = np.minimum(counts, m)  # (P,)
+    capped = np.flatnonzero(counts > m)  # (Q,) pillars holding more than M points
+    if len(capped):  # drop the sorted points [start + M, start + count) of those pillars
+        lo, extra = starts[capped] + m, counts[capped] - m  # (Q,) first dropped point, how many
+        drop = np.repeat(lo - (np.cumsum(extra) - extra), extra) + np.arange(int(extra.sum()))  # (n - K,)
+        keep = np.ones(n, dtype=bool)
+        keep[drop] = False
+        pts = np.compress(keep, pts, axis=1)  # (3, K)
+
     coords = np.empty((n_pil, 2), dtype=np.int32)  # [ix, iy] by // and - (np.divmod is not vectorized)
     coords[:, 0] = cells // ny
     coords[:, 1] = cells - coords[:, 0] * ny
-    return Pillars(
-        features=features,
-        coords=coords,
-        counts=kept_counts.astype(np.int32),
-        grid=grid,
-    )
+    return PillarPoints(pts, kept_counts.astype(np.int32), coords, offsets, top, grid, m, cells)
+
+
+def pillarize(
+    points: np.ndarray,
+    grid: Grid,
+    z_min: float = -2.0,
+    z_max: float = 2.0,
+    max_points: int = 32,
+    seed: int | np.random.Generator | None = 0,
+) -> Pillars:
+    """Crop points (N, >=3) and build the pillar tensor of eq. 4; a seeded random subset above M.
+
+    = `pillar_points(...).padded()`: pillar means and sigma_z over all points of the pillar, before the cap
+    to M; the subset depends on the seed and the points, not on their order in the input.
+    """
+    return pillar_points(points, grid, z_min, z_max, max_points, seed).padded()
 
 
 def project_labels(points: np.ndarray, category: np.ndarray, grid: Grid) -> np.ndarray:
