@@ -38,8 +38,9 @@ def _randomize_bn(net: torch.nn.Module, seed: int = 0) -> None:
             n = m.num_features
             m.running_mean.copy_(0.5 * torch.randn(n, generator=g))
             m.running_var.copy_(0.5 + 1.5 * torch.rand(n, generator=g))
-            m.weight.data.copy_(1 + 0.3 * torch.randn(n, generator=g))
-            m.bias.data.copy_(0.3 * torch.randn(n, generator=g))
+            if m.affine:
+                m.weight.data.copy_(1 + 0.3 * torch.randn(n, generator=g))
+                m.bias.data.copy_(0.3 * torch.randn(n, generator=g))
 
 
 def _checkpoint(path, length: float = 6.0, seed: int = 0):
@@ -198,3 +199,75 @@ def test_onnx_matches_torch_on_the_real_rellis_scan(tmp_path, rellis_scan):
     assert summary["pillars"] > 300 and max(summary[f"max_abs_diff_{n}"] for n in OUTPUT_NAMES) <= 1e-4
     _assert_maps_close(OnnxPredictor(tmp_path / "gsat.onnx").predict(pts),
                        GSATPredictor.from_checkpoint(ckpt, grid).predict(pts), atol=1e-4)
+
+
+def test_compact_encoder_and_cell_outputs_equal_the_padded_dense_path():
+    torch.manual_seed(4)
+    grid = Grid.centered(4.5, 3.0, 0.15)
+    net = GSATNet(grid.nx, grid.ny).eval()
+    _randomize_bn(net, 4)
+    fused = fuse_for_inference(net)
+    center = torch.randn(net.latent_dim)
+    from gsat.bev import pillar_points
+
+    pp = pillar_points(synthetic_scan(seed=3, n_ground=20000, max_range=3.0, height=1.0), grid)
+    assert pp.counts.max() == 32 and pp.counts.min() == 1  # capped and single-point pillars
+    pil = pp.padded()
+    counts = torch.from_numpy(pil.counts.astype(np.int64))
+    coords = torch.from_numpy(pil.coords.astype(np.int64))
+    coords = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
+    with torch.inference_mode():
+        want = fused.encode_pillars(torch.from_numpy(pil.features), counts)
+        got = fused.encode_pillar_points(torch.from_numpy(pp.points.T), torch.from_numpy(pp.offsets), counts)
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+        rows, by_count, widths = pp.slot_order()
+        assert sorted(rows.tolist()) == list(range(pp.points.shape[1])) and widths[0] == len(pp.counts)
+        slot_major = torch.from_numpy(np.take(pp.points, rows, axis=1).T)
+        got_slots = fused.encode_pillar_points(slot_major, torch.from_numpy(pp.offsets), counts,
+                                               (torch.from_numpy(by_count), widths.tolist()))
+        torch.testing.assert_close(got_slots, got, atol=1e-6, rtol=0)
+        dense = net.dense_maps(torch.from_numpy(pil.features), coords, counts, 1, center, True)
+        z, tau, dist = fused.cell_outputs(got, torch.from_numpy(pp.cell_index()), center)
+    ix, iy = coords[:, 1], coords[:, 2]
+    torch.testing.assert_close(tau, dense.tau[0, ix, iy], atol=1e-5, rtol=0)
+    torch.testing.assert_close(dist, dense.distance[0, ix, iy], atol=1e-5, rtol=0)
+    torch.testing.assert_close(z, dense.latent[0, ix, iy], atol=1e-5, rtol=0)
+
+
+def test_predictor_layers_come_from_the_pillars(tmp_path, monkeypatch):
+    import gsat.predict
+    from gsat.mapping import elevation_layer
+
+    ckpt = _checkpoint(tmp_path / "last.pt", seed=5)
+    pred = fused_predictor(GSATPredictor.from_checkpoint(ckpt))
+    pts = synthetic_scan(seed=8, n_ground=8000, max_range=4.0, height=1.0)
+    pts = pts[np.abs(np.modf(pts[:, :2] / pred.grid.resolution)[0]).min(axis=1) > 1e-3]  # away from cell edges
+    local = pred.predict(pts)
+    monkeypatch.setattr(gsat.predict, "SLOT_MAJOR_POINTS", 0)  # the slot-major encoder of large scans
+    _assert_maps_close(pred.predict(pts), local, atol=1e-6)
+    elevation, observed = elevation_layer(pts[(pts[:, 2] >= pred.z_range[0]) & (pts[:, 2] <= pred.z_range[1])],
+                                          pred.grid)
+    np.testing.assert_array_equal(local.observed, observed)
+    np.testing.assert_array_equal(local.elevation, elevation)
+    assert np.isfinite(local.traversability[local.observed]).all() and np.isnan(local.anomaly[~local.observed]).all()
+    empty = pred.predict(np.zeros((0, 4), np.float32))
+    assert np.isnan(empty.traversability).all() and not empty.observed.any()
+    one = pred.predict(np.array([[0.01, 0.02, -1.0, 0.5]], np.float32))
+    assert one.observed.sum() == 1 and np.isfinite(one.traversability).sum() == 1
+
+
+@pytest.mark.skipif(not hasattr(Config().model, "latent_norm"), reason="model.latent_norm not in this version")
+def test_fused_network_folds_the_latent_normalisation():
+    cfg = Config().model
+    cfg.latent_norm, cfg.latent_init_gain = True, 2.0
+    torch.manual_seed(6)
+    net = build_model(cfg, 20, 16).eval()
+    _randomize_bn(net, 6)
+    pil = pillarize(synthetic_scan(seed=1, n_ground=8000, max_range=3.0), Grid.centered(3.0, 2.4, 0.15))
+    coords = torch.from_numpy(pil.coords.astype(np.int64))
+    args = (torch.from_numpy(pil.features), torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1),
+            torch.from_numpy(pil.counts.astype(np.int64)), 1, torch.zeros(cfg.latent_dim), True)
+    with torch.inference_mode():
+        want, got = net.dense_maps(*args), fuse_for_inference(net).dense_maps(*args)
+    for a, b in zip(want[:3], got[:3], strict=True):
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=0, equal_nan=True)

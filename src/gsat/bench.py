@@ -2,13 +2,16 @@
 
 One timed scan is what `gsat map` does per scan:
   read the .bin (np.fromfile) -> drop no-returns, level with the pose's roll/pitch and crop to the grid and
-  z range (`level_and_crop`) -> `predictor.predict`: pillarize -> network -> classification (d <= r, d / r)
-  -> map layers (traversability, anomaly, normal, elevation, observed)
+  z range (`gsat.supervision.level_and_crop`) -> `predictor.predict`: pillarize (`gsat.bev.pillar_points`:
+  kept points + per-pillar means, sigma_z, highest z; no padded tensor for torch) -> network (encoder on the
+  kept points, dense convs, head on the occupied cells only) -> classification (d <= r, d / r) -> map layers
+  (traversability, anomaly, normal, elevation, observed: scattered from the pillars, nothing binned twice)
 Predictors are built once, outside the timing: torch = `GSATPredictor` with the BN-folded network of
-`gsat.export.fuse_for_inference` (under `torch.inference_mode`), onnx = `OnnxPredictor` on an export of the
-same network. Wall times on a shared machine include waiting for the CPU; `cpu_median_ms` (process CPU
-time) does not. Scans: the real RELLIS-3D scan of the fixtures (`rellis3d/000104.bin`, 131k points, no pose:
-levelled with the identity) and simulated OS1-64 scans (`gsat.sim.simulate`, 'trail' world, wheeled).
+`gsat.export.fuse_for_inference` (under `torch.inference_mode`, 1 thread), onnx = `OnnxPredictor` on an
+export of the same network (it takes the padded pillar tensor). Wall times on a shared machine include
+waiting for the CPU; `cpu_median_ms` (process CPU time) does not. Scans: the real RELLIS-3D scan of the
+fixtures (`rellis3d/000104.bin`, 131k points, no pose: levelled with the identity) and simulated OS1-64
+scans (`gsat.sim.simulate`, 'trail' world, wheeled).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import torch
 
 from gsat.bev import Grid
 from gsat.data.frame import finite_returns
-from gsat.supervision import level_points
+from gsat.supervision import level_and_crop, level_points
 
 log = logging.getLogger(__name__)
 
@@ -47,43 +50,6 @@ class BenchScan:
     path: Path
     pose: np.ndarray
     kind: str = "real"  # real | sim | synthetic
-
-
-def level_and_crop(raw: np.ndarray, pose: np.ndarray, grid: Grid, z_range: tuple[float, float]) -> np.ndarray:
-    """Real returns of a raw scan (N, >=3), levelled, inside the grid and z range: (n, C) float32.
-
-    = `finite_returns` + `level_points` + `crop_points`, in ~1 ms instead of 10-40 ms on a 131k-point scan:
-    levelling keeps distances to the sensor, so returns beyond the farthest grid corner (at the z limits)
-    are dropped first (NaN / inf fail that test too); (0, 0, 0) no-returns are found on the float bits.
-    """
-    from gsat.supervision import levelling_rotation
-
-    raw = np.asarray(raw, dtype=np.float32)
-    bits = raw[:, :3].view(np.uint32)  # (N, 3) IEEE bits; +-0.0 have no bit set but the sign
-    nonzero = (bits[:, 0] | bits[:, 1] | bits[:, 2]) & np.uint32(0x7FFFFFFF) != 0  # (N,) not (0, 0, 0)
-    r2 = np.square(raw[:, 0])  # (N,) [m^2]
-    r2 += np.square(raw[:, 1])
-    r2 += np.square(raw[:, 2])
-    reach2 = (max(abs(grid.x_min), abs(grid.x_max)) ** 2 + max(abs(grid.y_min), abs(grid.y_max)) ** 2
-              + max(abs(z_range[0]), abs(z_range[1])) ** 2)
-    near = np.take(raw, np.flatnonzero(nonzero & (r2 <= reach2 * (1 + 1e-5))), axis=0)  # (n, C) within reach
-    rot = levelling_rotation(np.asarray(pose, dtype=np.float64)).astype(np.float32)  # (3, 3)
-    src = np.ascontiguousarray(near[:, :3].T)  # (3, n) x, y, z [m]
-    lev = np.empty_like(src)  # (3, n) levelled x, y, z [m]
-    for i in range(3):
-        np.multiply(src[0], rot[i, 0], out=lev[i])
-        lev[i] += rot[i, 1] * src[1]
-        lev[i] += rot[i, 2] * src[2]
-    x, y, z = lev
-    inside = (x >= grid.x_min) & (x < grid.x_max) & (y >= grid.y_min) & (y < grid.y_max)
-    inside &= (z >= z_range[0]) & (z <= z_range[1])
-    idx = np.flatnonzero(inside)  # (k,)
-    out = np.empty((len(idx), near.shape[1]), dtype=np.float32)  # (k, C)
-    for i in range(3):
-        np.take(lev[i], idx, out=out[:, i])
-    if near.shape[1] > 3:
-        out[:, 3:] = np.take(near[:, 3:], idx, axis=0)
-    return out
 
 
 def load_levelled(scan: BenchScan, grid: Grid | None = None, z_range: tuple[float, float] = (-2.0, 2.0)) -> np.ndarray:
@@ -181,27 +147,24 @@ def _stats(values: Sequence[float]) -> dict[str, float]:
 
 def _stage_times(scan: BenchScan, pred, backend: str) -> dict[str, float]:
     """One instrumented pass through the same steps [s]: read+level, pillarize, network, layers."""
-    from gsat.bev import crop_points
-    from gsat.predict import _layers_from_tau_distance
+    from gsat.predict import layers_from_pillars
 
     t0 = time.perf_counter()
     pts = load_levelled(scan, pred.grid, pred.z_range)
     t1 = time.perf_counter()
-    pillars = pred.pillars(pts)
+    pp = pred.pillar_points(pts)
+    pillars = pp.padded() if backend == "onnx" else None  # the ONNX graph's input; torch encodes pp directly
     t2 = time.perf_counter()
     if backend == "onnx":
         tau, dist, _ = pred.run(pillars)
     else:
-        from gsat.export import pillar_inputs
-
-        feats, coords, counts = pillar_inputs(pillars)
-        coords = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
+        counts = torch.from_numpy(pp.counts.astype(np.int64))
         with torch.inference_mode():
-            maps = pred.net.dense_maps(feats, coords, counts, 1, pred.center, pred.empty_unknown)
-        tau, dist = maps.tau[0].numpy(), maps.distance[0].numpy()
+            pillar = pred.net.encode_pillar_points(torch.from_numpy(pp.points.T), torch.from_numpy(pp.offsets), counts)
+            _, tau, dist = pred.net.cell_outputs(pillar, torch.from_numpy(pp.cell_index()), pred.center)
+        tau, dist = tau.numpy(), dist.numpy()
     t3 = time.perf_counter()
-    inside = pts[crop_points(pts, pred.grid, *pred.z_range)]
-    _layers_from_tau_distance(pred.grid, tau, dist, pred.radius, inside)
+    layers_from_pillars(pp, tau, dist, pred.radius)
     t4 = time.perf_counter()
     return {"read_level": t1 - t0, "pillarize": t2 - t1, "network": t3 - t2, "layers": t4 - t3}
 
@@ -222,7 +185,7 @@ def time_scan(scan: BenchScan, pred, backend: str, repeats: int = 30, warmup: in
         cpu.append(time.process_time() - c0)
     stages = [_stage_times(scan, pred, backend) for _ in range(max(3, repeats // 3))]
     pts = load_levelled(scan, pred.grid, pred.z_range)
-    pillars = pred.pillars(pts)
+    pillars = pred.pillar_points(pts)
     out = {"scan": scan.name, "kind": scan.kind, "grid": f"{pred.grid.nx}x{pred.grid.ny}",
            "length_m": round(pred.grid.nx * pred.grid.resolution, 3), "backend": backend, "repeats": repeats,
            **_stats(wall), "cpu_median_ms": round(1e3 * float(np.median(cpu)), 3),

@@ -28,7 +28,7 @@ Plugging the model into a ROS 2 node (no ROS here, so this is the recipe, not co
      (`gsat.data.rosbag.pointcloud2_to_xyzi` does this for rosbags messages; the byte layout of an rclpy
      message is the same, so `np.frombuffer(msg.data, dtype=pointcloud2_dtype(msg.fields, msg.point_step))`).
   2. Level the scan: look up map <- sensor at the cloud's header stamp (`buffer.lookup_transform`), build
-     the 4x4 pose and call `gsat.bench.level_and_crop(points, pose, predictor.grid, predictor.z_range)`
+     the 4x4 pose and call `gsat.supervision.level_and_crop(points, pose, predictor.grid, predictor.z_range)`
      (drops no-returns, removes roll/pitch keeping the heading, crops to the grid: ~1-2 ms for 131k points;
      it equals `gsat.data.frame.finite_returns` + `gsat.supervision.level_points` + `gsat.bev.crop_points`,
      which take 10-40 ms together on a real scan).
@@ -85,6 +85,19 @@ def _fuse_conv_block(block: nn.Sequential) -> nn.Sequential:
     """Conv (no bias) + BN + ReLU -> Conv (with bias) + ReLU, eval-mode equivalent."""
     conv, bn = block[0], block[1]
     return nn.Sequential(fuse_conv_bn_eval(conv.eval(), bn.eval()), nn.ReLU())
+
+
+def _latent_linear(encoder: nn.Sequential) -> nn.Linear:
+    """The head's Linear(H, L) producing z, with a trailing non-affine BN of z and fixed scale folded in."""
+    lin = copy.deepcopy(encoder[1])
+    if len(encoder) > 2:  # model.latent_norm: BatchNorm1d(L, affine=False), then z * scale
+        bn = encoder[2]
+        gain = torch.as_tensor(float(getattr(encoder[3], "scale", 1.0)) if len(encoder) > 3 else 1.0)
+        scale = gain / torch.sqrt(bn.running_var + bn.eps)  # (L,)
+        with torch.no_grad():
+            lin.weight.mul_(scale[:, None])
+            lin.bias.copy_((lin.bias - bn.running_mean) * scale)
+    return lin
 
 
 def sample_aligned(hidden: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
@@ -146,7 +159,7 @@ class FusedGSATNet(nn.Module):
         with torch.no_grad():
             self.cell_linear.weight.copy_(lin.weight[:, :, None, None])
             self.cell_linear.bias.copy_(lin.bias)
-        self.latent_linear = head.encoder[1]  # Linear(H, L): z
+        self.latent_linear = _latent_linear(head.encoder)  # Linear(H, L): z (latent normalisation folded in)
         self.regression = head.regression  # Linear(L, 1)
         act = head.latent_act
         self.latent_activation = isinstance(act, nn.Sequential)
@@ -155,6 +168,16 @@ class FusedGSATNet(nn.Module):
             scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
             self.register_buffer("latent_scale", scale.detach().clone())
             self.register_buffer("latent_shift", (bn.bias - bn.running_mean * scale).detach().clone())
+        # Compact encoder (`encode_pillar_points`): W f = (W_p + W_c) [x_l y_l z] + W_c (-mean) + w_s sigma_z for
+        # f = [p, p - mean, sigma_z], and the per-pillar part is constant over the pillar's points.
+        w = self.point_linear.weight.detach()  # (C, 7)
+        self.register_buffer("point_weight_t", (w[:, 0:3] + w[:, 3:6]).t().contiguous())  # (3, C) per point
+        self.register_buffer("pillar_weight_t", w[:, 3:7].t().contiguous())  # (4, C) on [-mean, sigma_z]
+        # The two 1x1 convs as linear layers on the (h*w, C) rows of the channels_last stride-2 map.
+        self.register_buffer("neck_weight", self.neck[0].weight.detach()[:, :, 0, 0].clone())  # (D, C)
+        quarter = 0.25 * self.cell_linear.weight.detach()[:, :, 0, 0]  # (H, D): / 4 of the 4-tap mean folded in
+        self.register_buffer("cell_weight_quarter_t", quarter.t().contiguous())  # (D, H)
+        self.register_buffer("cell_bias_quarter", 0.25 * self.cell_linear.bias.detach())  # (H,)
         for p in self.parameters():
             p.requires_grad_(False)
         self.eval()
@@ -172,6 +195,63 @@ class FusedGSATNet(nn.Module):
         x = torch.matmul(real, self.point_linear.weight.t())  # (N_real, C); bias and ReLU after the max (monotone)
         x = torch.segment_reduce(x, "max", lengths=counts, unsafe=True)  # (P, C)
         return torch.relu(x + self.point_linear.bias)
+
+    def encode_pillar_points(self, points: torch.Tensor, offsets: torch.Tensor, counts: torch.Tensor,
+                             slots: tuple[torch.Tensor, list[int]] | None = None) -> torch.Tensor:
+        """Pillar features (P, C) straight from `gsat.bev.PillarPoints` (no padded tensor); = encode_pillars.
+
+        points (K, 3) [x_l, y_l, z] of the kept points, pillar-major, offsets (P, 4) [-mean x_l, -mean y_l,
+        -mean z, sigma_z], counts (P,): the linear layer splits into a per-point and a per-pillar term, and
+        the max over a pillar's points commutes with adding its constant (float rounding: ~1e-7 apart).
+        With slots = (by_count (P,), widths) of `PillarPoints.slot_order`, points are in that slot-major
+        order and the max runs over contiguous slot blocks (the same values; ~2x faster on a full scan).
+        """
+        x = torch.matmul(points, self.point_weight_t)  # (K, C)
+        if slots is None:
+            x = torch.segment_reduce(x, "max", lengths=counts, unsafe=True)  # (P, C)
+        else:
+            by_count, widths = slots
+            top = x[: widths[0]].clone()  # (P, C) slot 0: every pillar, by count
+            start = widths[0]
+            for w in widths[1:]:  # slots 1..S-1 (S <= M): their pillars are a prefix of by_count
+                torch.maximum(top[:w], x[start:start + w], out=top[:w])
+                start += w
+            x = torch.empty_like(top).index_copy_(0, by_count, top)  # (P, C) back in pillar order
+        x += torch.addmm(self.point_linear.bias, offsets, self.pillar_weight_t)  # (P, C) per-pillar term + bias
+        return torch.relu_(x)
+
+    def cell_outputs(self, pillar: torch.Tensor, cells: torch.Tensor, center: torch.Tensor):
+        """Latent z (P, L), tau (P,) and ||z - center|| (P,) of one scan's occupied cells, from pillar features (P, C).
+
+        cells (P,) int64 linear index ix * ny + iy. Only the backbone runs densely (convs on the canvas and
+        the stride-2 map); the 1x1 neck and the head's first layer run as matrix products on the stride-2
+        rows, then the head on the P cells (their x2 bilinear samples of the stride-2 map).
+        """
+        c = pillar.shape[1]
+        flat = pillar.new_zeros((self.nx * self.ny, c)).index_put_((cells,), pillar)  # (nx*ny, C)
+        canvas = flat.view(1, self.nx, self.ny, c).permute(0, 3, 1, 2)  # (1, C, nx, ny) channels_last
+        x = self.backbone(canvas)  # (1, C, h, w) channels_last
+        h, w = x.shape[-2:]
+        rows = x.permute(0, 2, 3, 1).reshape(h * w, x.shape[1])  # (h*w, C) a view
+        q = torch.relu_(torch.addmm(self.neck[0].bias, rows, self.neck_weight.t()))  # (h*w, D)
+        hidden = torch.addmm(self.cell_bias_quarter, q, self.cell_weight_quarter_t)  # (h*w, H) / 4 (exact)
+        taps = self.upsample_taps(h, w).to(cells.device).index_select(1, cells)  # (4, P) stride-2 rows
+        v = hidden.index_select(0, taps.reshape(-1)).view(4, -1, hidden.shape[1])  # (4, P, H)
+        z, tau = self.head(v.sum(dim=0))  # (P, L), (P,): the x2 bilinear sample of `sample_aligned`
+        dist = (z - center.to(z.dtype)).square_().sum(dim=1).sqrt_()  # (P,) ||z - o||
+        return z, tau, dist
+
+    def upsample_taps(self, h: int, w: int) -> torch.Tensor:
+        """Rows (4, nx*ny) int64 of the (h, w) stride-2 map that `sample_aligned` averages for every cell (cached)."""
+        key = (self.nx, self.ny, h, w)
+        if getattr(self, "_taps_key", None) != key:
+            cell = torch.arange(self.nx * self.ny)
+            ix, iy = torch.div(cell, self.ny, rounding_mode="floor"), torch.remainder(cell, self.ny)
+            i0, j0 = ix // 2, iy // 2  # coarse cell of i / 2; the next one for odd i (replicated at the edge)
+            i1, j1 = torch.clamp(ix - i0, max=h - 1), torch.clamp(iy - j0, max=w - 1)
+            r0, r1 = i0 * w, i1 * w
+            self._taps, self._taps_key = torch.stack((r0 + j0, r0 + j1, r1 + j0, r1 + j1)), key
+        return self._taps
 
     def _encode_pillars_onnx(self, features: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
         """Export path of `encode_pillars` with opset-17 ops (no segment max): (P, C).

@@ -7,18 +7,47 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gsat.bev import Grid, crop_points, pillarize
+from gsat.bev import Grid, PillarPoints, crop_points, pillar_points
 from gsat.mapping import LocalMap, elevation_layer
 
 
-def _layers_from_tau_distance(grid: Grid, tau: np.ndarray, distance: np.ndarray, radius: float,
-                              points: np.ndarray) -> LocalMap:
-    elevation, observed = elevation_layer(points, grid)
+def _layers(grid: Grid, tau: np.ndarray, distance: np.ndarray, radius: float, elevation: np.ndarray,
+            observed: np.ndarray) -> LocalMap:
+    """LocalMap from dense tau / distance (nx, ny), NaN where unknown, and the elevation / observed layers."""
     known = np.isfinite(tau)
     anomaly = (distance / max(radius, 1e-12)).astype(np.float32)
     normal = np.where(known, (distance <= radius).astype(np.float32), np.nan).astype(np.float32)
     return LocalMap(grid, tau.astype(np.float32), np.where(known, anomaly, np.nan).astype(np.float32), normal,
                     elevation, observed)
+
+
+def _cell_layer(grid: Grid, cells: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(nx, ny) float32 with per-pillar values (P,) at the pillars' cells (P,) (linear index), NaN elsewhere."""
+    out = np.full(grid.nx * grid.ny, np.nan, dtype=np.float32)
+    out[cells] = values
+    return out.reshape(grid.shape)
+
+
+def layers_from_pillars(pp: PillarPoints, tau: np.ndarray, distance: np.ndarray, radius: float) -> LocalMap:
+    """Map layers of one scan from its pillars and tau / distance, per pillar (P,) or dense (nx, ny).
+
+    elevation = the highest point of each pillar and observed = the pillars' cells (the cells where the
+    network ran), so nothing is cropped or binned a second time.
+    """
+    cells = pp.cell_index()
+    observed = np.zeros(pp.grid.nx * pp.grid.ny, dtype=bool)
+    observed[cells] = True
+    observed = observed.reshape(pp.grid.shape)
+    g = pp.grid
+    if tau.ndim == 2:  # dense maps (a head that ran on every cell)
+        return _layers(g, tau, distance, radius, _cell_layer(g, cells, pp.z_max), observed)
+    anomaly = (distance / max(radius, 1e-12)).astype(np.float32)  # (P,) the same values as `_layers`
+    normal = (distance <= radius).astype(np.float32)
+    return LocalMap(g, _cell_layer(g, cells, tau), _cell_layer(g, cells, anomaly), _cell_layer(g, cells, normal),
+                    _cell_layer(g, cells, pp.z_max), observed)
+
+
+SLOT_MAJOR_POINTS = 8192  # kept points from which the encoder's max runs slot-major (`PillarPoints.slot_order`)
 
 
 class GSATPredictor:
@@ -54,23 +83,45 @@ class GSATPredictor:
         return cls(net, sphere.center, float(sphere.radius), grid, z_range or (cfg.grid.z_min, cfg.grid.z_max),
                    cfg.pillars.max_points, device, cfg.model.empty_cells_unknown)
 
+    def pillar_points(self, points: np.ndarray) -> PillarPoints:
+        """Compact pillars of a levelled scan on the predictor's grid (seed 0)."""
+        return pillar_points(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0)
+
     def pillars(self, points: np.ndarray):
-        """Pillars of a levelled scan on the predictor's grid."""
-        return pillarize(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0)
+        """Padded pillars (eq. 4) of a levelled scan on the predictor's grid."""
+        return self.pillar_points(points).padded()
 
     @torch.inference_mode()
     def predict(self, points: np.ndarray) -> LocalMap:
-        """Layers of one levelled scan (N, >=3)."""
-        p = self.pillars(points)
-        feats = torch.from_numpy(p.features).to(self.device)
-        coords = torch.from_numpy(p.coords.astype(np.int64)).to(self.device)
+        """Layers of one levelled scan (N, >=3).
+
+        With the BN-folded network (`gsat.export.fuse_for_inference`) and empty cells unknown, the pillars
+        are encoded without the padded tensor and the head runs on the occupied cells only; otherwise the
+        network's `dense_maps` runs on the padded pillars. Both give the same layers (within ~1e-6).
+        """
+        pp = self.pillar_points(points)
+        if len(pp.counts) == 0:
+            return layers_from_pillars(pp, np.zeros(0, np.float32), np.zeros(0, np.float32), self.radius)
+        counts = torch.from_numpy(pp.counts.astype(np.int64)).to(self.device)
+        if self.empty_unknown and hasattr(self.net, "encode_pillar_points"):
+            offsets = torch.from_numpy(pp.offsets).to(self.device)
+            if pp.points.shape[1] >= SLOT_MAJOR_POINTS:  # many points: slot-major max beats segment_reduce
+                rows, by_count, widths = pp.slot_order()
+                points_t = torch.from_numpy(np.take(pp.points, rows, axis=1).T).to(self.device)  # (K, 3)
+                slots = (torch.from_numpy(by_count).to(self.device), widths.tolist())
+                pillar = self.net.encode_pillar_points(points_t, offsets, counts, slots)
+            else:
+                points_t = torch.from_numpy(pp.points.T).to(self.device)  # (K, 3) view of (3, K)
+                pillar = self.net.encode_pillar_points(points_t, offsets, counts)
+            cells = torch.from_numpy(pp.cell_index()).to(self.device)  # (P,)
+            _, tau, dist = self.net.cell_outputs(pillar, cells, self.center)  # (P,) each
+            return layers_from_pillars(pp, tau.float().cpu().numpy(), dist.float().cpu().numpy(), self.radius)
+        coords = torch.from_numpy(pp.coords.astype(np.int64)).to(self.device)
         coords = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)  # (P, 3) [0, ix, iy]
-        counts = torch.from_numpy(p.counts.astype(np.int64)).to(self.device)
+        feats = torch.from_numpy(pp.padded().features).to(self.device)
         maps = self.net.dense_maps(feats, coords, counts, 1, self.center, self.empty_unknown)
-        tau = maps.tau[0].float().cpu().numpy()
-        dist = maps.distance[0].float().cpu().numpy()
-        inside = points[crop_points(points, self.grid, *self.z_range)]
-        return _layers_from_tau_distance(self.grid, tau, dist, self.radius, inside)
+        return layers_from_pillars(pp, maps.tau[0].float().cpu().numpy(), maps.distance[0].float().cpu().numpy(),
+                                   self.radius)
 
 
 def _baseline_layers(grid: Grid, trav: np.ndarray, points: np.ndarray, threshold: float = 0.5) -> LocalMap:
@@ -154,9 +205,13 @@ class OnnxPredictor:
         self.max_points = int(meta["max_points"])
         self.empty_unknown = bool(meta.get("empty_unknown", True))
 
+    def pillar_points(self, points: np.ndarray) -> PillarPoints:
+        """Compact pillars of a levelled scan on the model's grid (same seed as GSATPredictor)."""
+        return pillar_points(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0)
+
     def pillars(self, points: np.ndarray):
-        """Pillars of a levelled scan on the model's grid (same seed as GSATPredictor)."""
-        return pillarize(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0)
+        """Padded pillars (the model's input) of a levelled scan."""
+        return self.pillar_points(points).padded()
 
     def run(self, pillars) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Raw outputs tau (nx, ny), distance (nx, ny), latent (nx, ny, L) of one scan's pillars."""
@@ -171,9 +226,9 @@ class OnnxPredictor:
 
     def predict(self, points: np.ndarray) -> LocalMap:
         """Layers of one levelled scan (N, >=3)."""
-        tau, dist, _ = self.run(self.pillars(points))
-        inside = points[crop_points(points, self.grid, *self.z_range)]
-        return _layers_from_tau_distance(self.grid, tau, dist, self.radius, inside)
+        pp = self.pillar_points(points)
+        tau, dist, _ = self.run(pp.padded())
+        return layers_from_pillars(pp, tau, dist, self.radius)
 
 
 def collect_latents(checkpoint: Path, cache: Path, seqs: list[str], max_samples: int = 40):

@@ -67,6 +67,41 @@ def level_points(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return out
 
 
+def level_and_crop(raw: np.ndarray, pose: np.ndarray, grid: Grid, z_range: tuple[float, float]) -> np.ndarray:
+    """Real returns of a raw scan (N, >=3), levelled, inside the grid and z range: (n, C) float32.
+
+    = `finite_returns` + `level_points` + `crop_points` (bit for bit), in ~1 ms instead of 10-40 ms on a
+    131k-point scan: levelling keeps distances to the sensor, so returns with a coordinate beyond the
+    farthest grid corner (at the z limits) are dropped first; that test runs on the float bits (|v| as
+    uint32 orders like the float, NaN above inf), and 0 < max |coordinate| also drops (0, 0, 0) no-returns.
+    """
+    raw = np.asarray(raw, dtype=np.float32)
+    reach = np.sqrt(max(abs(grid.x_min), abs(grid.x_max)) ** 2 + max(abs(grid.y_min), abs(grid.y_max)) ** 2
+                    + max(abs(z_range[0]), abs(z_range[1])) ** 2)  # [m] farthest levelled point kept
+    bits = raw[:, :3].view(np.uint32)  # (N, 3) IEEE bits
+    sign_off = np.uint32(0x7FFFFFFF)
+    mag = bits[:, 0] & sign_off  # (N,) bits of max(|x|, |y|, |z|)
+    np.maximum(mag, bits[:, 1] & sign_off, out=mag)
+    np.maximum(mag, bits[:, 2] & sign_off, out=mag)
+    mag -= np.uint32(1)  # all-zero points wrap to the top and fail the test below
+    near = np.take(raw, np.flatnonzero(mag < np.float32(reach * (1 + 1e-5)).view(np.uint32)), axis=0)  # (n, C)
+    rot = levelling_rotation(np.asarray(pose, dtype=np.float64)).astype(np.float32)  # (3, 3)
+    src = np.ascontiguousarray(near[:, :3].T)  # (3, n) x, y, z [m]
+    lev = np.empty_like(src)  # (3, n) levelled x, y, z [m], the same sums as `level_points`
+    for i in range(3):
+        np.multiply(src[0], rot[i, 0], out=lev[i])
+        lev[i] += rot[i, 1] * src[1]
+        lev[i] += rot[i, 2] * src[2]
+    x, y, z = lev
+    inside = (x >= grid.x_min) & (x < grid.x_max) & (y >= grid.y_min) & (y < grid.y_max)
+    inside &= (z >= z_range[0]) & (z <= z_range[1])
+    idx = np.flatnonzero(inside)  # (k,)
+    out = np.take(near, idx, axis=0)  # (k, C) whole rows (extra columns), then the levelled x, y, z
+    for i in range(3):
+        out[:, i] = lev[i][idx]
+    return out
+
+
 def poses_in_levelled_frame(poses: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """Positions and headings (K, 4) [x, y, z m, heading rad] of poses (K, 4, 4) in ref's levelled frame."""
     yaw_ref = yaw_of(ref)
