@@ -280,6 +280,9 @@ def cmd_map(args) -> int:
         raise CommandError("needs a folder sequence (--data DIR --seq S) or a bag (--bag BAG)")
     if not args.bag and any(topic_opts.values()):
         raise CommandError("--cloud-topic/--odom-topic/--tf-parent/--tf-child need --bag")
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))  # spinning OpenMP threads on a busy small CPU cost ~30x
     grid = Grid.centered(args.range, args.range, cfg.grid.resolution)
     if args.method == "gsat":
         from gsat.export import make_predictor
@@ -287,7 +290,7 @@ def cmd_map(args) -> int:
         if not args.checkpoint and not args.onnx:
             raise CommandError("--method gsat needs --checkpoint RUN/best.pt (or --onnx MODEL.onnx)")
         predictor = make_predictor(args.backend, checkpoint=args.checkpoint, onnx_path=args.onnx, grid=grid,
-                                   cache_dir=Path(args.out))
+                                   threads=max(1, args.threads), cache_dir=Path(args.out))
     else:
         from gsat.compare import make_baseline_predictor
 
@@ -550,6 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--range", type=float, default=8.0, help="local map side [m] (paper: 8 m)")
     p.add_argument("--every", type=int, default=1, help="use every N-th scan")
+    p.add_argument("--threads", type=int, default=1, help="torch / onnxruntime threads (1: fastest on a busy CPU)")
     p.add_argument("--ros1", action="store_true", help="write a ROS 1 .bag instead of a ROS 2 mcap bag")
     p.add_argument("--json")
     _common(p)

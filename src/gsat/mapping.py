@@ -149,15 +149,21 @@ def map_frames(frames, predictor, world: Grid | None = None, on_scan=None, progr
 
     `predictor.predict(levelled points) -> LocalMap`; `on_scan(frame, local_map)` is called for every scan
     (writers stream their outputs there, so memory stays flat in the length of the sequence). Without a
-    world grid no global map is fused.
+    world grid no global map is fused. A predictor with `grid` and `z_range` gets only the levelled points
+    inside them (`level_and_crop`: the points its layers are built from, levelled alike, ~5x faster).
     """
     from tqdm import tqdm
 
-    from gsat.supervision import level_points
+    from gsat.supervision import level_and_crop, level_points
 
+    crop = getattr(predictor, "grid", None), getattr(predictor, "z_range", None)
     fused = FusedMap(world) if world is not None else None
     for frame in tqdm(frames, total=total, desc="map", unit="scan", disable=None if progress else True):
-        local = predictor.predict(level_points(frame.points, frame.pose))
+        if crop[0] is not None and crop[1] is not None:
+            levelled = level_and_crop(frame.points, frame.pose, crop[0], crop[1])
+        else:
+            levelled = level_points(frame.points, frame.pose)
+        local = predictor.predict(levelled)
         if fused is not None:
             fused.add(local, frame.pose)
         if on_scan is not None:
