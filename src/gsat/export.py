@@ -5,7 +5,11 @@
 branch (unused at inference) removed, and the head's first linear layer applied on the stride-2 map before
 the x2 bilinear upsampling (the two commute: interpolation weights sum to one), so only the occupied cells
 are interpolated instead of the whole 32-channel full-resolution map. `GSATPredictor(fuse_for_inference(net),
-...)` and `GSATInference` accept it in place of a `GSATNet`.
+...)` and `GSATInference` accept it in place of a `GSATNet`. On the torch CPU path `GSATPredictor.predict`
+uses its per-scan shortcuts: `encode_pillar_points` runs the pillar encoder on the kept points of
+`gsat.bev.PillarPoints` (no padded (P, M, 7) tensor: the linear layer splits into a per-point term and a
+per-pillar term added after the max), and `cell_outputs` runs the 1x1 convs as matrix products and the head
+on the occupied cells only (its x2 bilinear taps cached per grid); outputs equal `dense_maps` within ~1e-6.
 
 `export_onnx(checkpoint, out)` writes an ONNX model (opset 17, `torch.onnx.export(dynamo=False)`) of
 `GSATInference` on the fused copy:
@@ -46,11 +50,11 @@ Plugging the model into a ROS 2 node (no ROS here, so this is the recipe, not co
   5. Optionally fuse a world map: `gsat.mapping.FusedMap(world_grid).add(local, pose)` per scan and publish
      `fused.local_map()` in the map frame at a low rate (a latched / transient-local QoS topic for nav2's
      static layer with `trinary_costmap: false`, or a rolling costmap layer subscribing the local grid).
-  Timing (`gsat.bench`, 2-core Xeon VM, one thread, real 131k-point RELLIS-3D scan, read to layers):
-  8 m x 8 m ~4.2 ms torch / ~3.6 ms onnxruntime, 24 m x 24 m (160 x 160) ~15 ms / ~17 ms, so 10 Hz leaves
-  the second core free. Run the predictor in its own callback group / thread so the LiDAR callback never
-  blocks TF, keep torch at one intra-op thread (two spinning OpenMP threads on a busy 2-core box cost 20x)
-  and export OPENBLAS_NUM_THREADS=1 for numpy.
+  Timing (`gsat.bench`, 2-core Xeon VM shared with training jobs, one thread, real 131k-point RELLIS-3D
+  scan, read to layers, median): 8 m x 8 m ~3.0 ms torch / ~2.7 ms onnxruntime, 24 m x 24 m (160 x 160)
+  ~8.2 ms / ~12 ms, so 10 Hz leaves the second core free. Run the predictor in its own callback group /
+  thread so the LiDAR callback never blocks TF, keep torch at one intra-op thread (two spinning OpenMP
+  threads on a busy 2-core box cost 20-30x) and export OPENBLAS_NUM_THREADS=1 for numpy.
 """
 
 from __future__ import annotations
