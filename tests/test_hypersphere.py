@@ -102,3 +102,49 @@ def test_all_reduce_is_a_no_op_without_distributed():
     stats = SphereStats(2)
     stats.add(torch.ones(4, 2))
     assert stats.all_reduce() is stats and stats.count == 4
+
+
+def test_rescale_latent_preserves_the_function_and_sets_unit_radius():
+    from gsat.hypersphere import rescale_latent
+    from gsat.model.head import TraversabilityHead
+
+    torch.manual_seed(0)
+    head = TraversabilityHead()
+    head.train()
+    q = torch.randn(256, 32)
+    head(q)  # BN running statistics move away from (0, 1)
+    head.eval()
+    z0, tau0, rec0 = head(q)
+    z0 = z0.detach()
+    sphere = Hypersphere(8)
+    sphere.update_center(z0[:64].mean(0), 0)
+    sphere.update_radius(float(sphere.distance(z0[:64]).mean()))
+    inside0 = sphere.distance(z0) <= sphere.radius
+    opt = torch.optim.Adam(head.parameters())
+    (tau0.sum() + z0.pow(2).sum()).backward()
+    opt.step()
+    opt.zero_grad()
+    with torch.no_grad():
+        z0, tau0, rec0 = head(q)
+    w = head.encoder[-1].weight
+    m0 = opt.state[w]["exp_avg"].clone()
+    r0 = sphere.radius
+    s = rescale_latent(head, sphere, opt)
+    with torch.no_grad():
+        z1, tau1, rec1 = head(q)
+    assert s == pytest.approx(1.0 / r0)
+    assert sphere.radius == 1.0
+    torch.testing.assert_close(z1, z0 * s, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(tau1, tau0, rtol=1e-4, atol=1e-5)  # the branches see the same BN output
+    torch.testing.assert_close(rec1, rec0, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(opt.state[w]["exp_avg"], m0 / s)
+    assert torch.equal(sphere.distance(z1) <= sphere.radius, sphere.distance(z0 * s) <= 1.0)
+    assert inside0.any() and (~inside0).any()
+
+
+def test_rescale_latent_needs_a_ready_sphere():
+    from gsat.hypersphere import rescale_latent
+    from gsat.model.head import TraversabilityHead
+
+    with pytest.raises(RuntimeError, match="not initialised"):
+        rescale_latent(TraversabilityHead(), Hypersphere(8))

@@ -1,5 +1,7 @@
 """Loss terms against hand computations, cell-set masks of the Table I modes, empty-cell handling."""
 
+import math
+
 import pytest
 import torch
 
@@ -58,7 +60,7 @@ def test_each_term_matches_a_hand_computation():
     expected_anom = (1 + 4) / 2 + 0.25 + (1 / (9 + ZETA) + 1 / (4 + ZETA)) / 2
     assert anomaly_loss(SQ, s, ZETA).item() == pytest.approx(expected_anom)
     # MSE over the 2 dims, then over the positive cells: ((1+1)/2 + (4+0)/2) / 2
-    assert reconstruction_loss(RECON, Q, s.positive).item() == pytest.approx(1.5)
+    assert reconstruction_loss(RECON, Q, s.positive, standardize=False).item() == pytest.approx(1.5)
     expected_reg = (0.2**2 + 0.0**2) / 2 + (0.2**2 + 0.4**2) / 2
     assert regression_loss(TAU, TARGET, s).item() == pytest.approx(expected_reg)
     out = _loss()
@@ -117,6 +119,21 @@ def test_empty_sets_give_zero_terms_and_finite_gradients():
         LossParams(mode="none"),
     )
     assert none.total.item() == 0.0  # no positives either
+
+
+def test_standardized_reconstruction_target_ignores_the_feature_scale():
+    from gsat.losses import reconstruction_target
+
+    q = torch.tensor([[1.0, 10.0], [3.0, 10.0], [5.0, 40.0]])
+    t = reconstruction_target(q, eps=0.0)
+    sd0 = math.sqrt(8.0 / 3.0)  # population std of (1, 3, 5)
+    torch.testing.assert_close(t[:, 0], torch.tensor([-2.0, 0.0, 2.0]) / sd0)
+    torch.testing.assert_close(t.mean(0), torch.zeros(2), atol=1e-6, rtol=0)
+    recon = torch.randn(3, 2)
+    pos = torch.tensor([True, True, False])
+    a = reconstruction_loss(recon, q, pos)
+    b = reconstruction_loss(recon, 100.0 * q + 7.0, pos)  # the backbone cannot shrink or shift its way out
+    assert a.item() == pytest.approx(b.item(), rel=2e-3)  # up to eps
 
 
 def test_reconstruction_target_is_detached():

@@ -75,6 +75,7 @@ class LossConfig:
     lambda_reg: float = 20.0
     zeta: float = 1e-6
     include_empty: bool = False  # supervise cells without points as unlabeled (the paper does)
+    recon_standardize: bool = True  # eq. 11 target: detached q z-scored per feature over the batch
 
 
 @dataclass
@@ -84,6 +85,7 @@ class HypersphereConfig:
     center_every: int = 5  # k [epochs]
     radius_momentum: float = 0.5  # epsilon
     calibrate_bn: bool = True  # BN running statistics from one pass over the data before the epoch-0 centre
+    unit_radius: bool = True  # after each radius update, rescale the latent so that r = 1 (function-preserving)
 
 
 @dataclass

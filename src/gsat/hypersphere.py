@@ -7,6 +7,7 @@ model in eval mode, no grad):
         sphere.update_center(stats.mean_latent(), e)
     stats = SphereStats(L); for each batch: stats.add(z[positive], sphere.center); stats.all_reduce()
     sphere.update_radius(stats.mean_distance())          # first call: r = mean d_p
+    rescale_latent(net.head, sphere, optimizer)          # unit_radius (default): latent unit := r
     ... train epoch e with sphere.center / sphere.radius (split with d <= r: normal, d > r: anomalous)
 """
 
@@ -132,6 +133,37 @@ class Hypersphere:
         self.center_epoch = int(state["center_epoch"])
         self.center_updates = int(state["center_updates"])
         self.radius_updates = int(state["radius_updates"])
+
+
+def rescale_latent(head, sphere: Hypersphere, optimizer=None) -> float:
+    """Change the latent's unit to the radius: z, o and r divided by r, so that r = 1; returns the factor 1/r.
+
+    Function-preserving: the normal/anomalous split (d <= r) is scale-free, and the branches read z
+    through a batch norm whose running statistics are rescaled with it. Why: eq. 10 is not
+    scale-invariant. Its pull and push gradients (2d and 2/d^3) balance at d = 1; the pull contracts
+    the latent every epoch, and once r << 1 the inverse-distance push dominates the split's border,
+    every unlabeled cell ends up anomalous and validation F1 falls to ~0.05 within 10 epochs (measured
+    on the simulated trail world). With r = 1 at the start of every epoch, eq. 10 acts at its balance
+    point. Adam's moments of the rescaled parameters are rescaled to the new gradient units.
+    """
+    if not sphere.ready or sphere.radius <= 0.0:
+        raise RuntimeError("hypersphere is not initialised: run the centre and radius passes first")
+    s = 1.0 / sphere.radius
+    last = head.encoder[-1]  # Linear(hidden, L): z = W h + b
+    bn = head.latent_bn  # BatchNorm1d(L) reading z, or None
+    with torch.no_grad():
+        for p in (last.weight, last.bias):
+            p.mul_(s)
+            state = optimizer.state.get(p, {}) if optimizer is not None else {}
+            if "exp_avg" in state:  # d loss / d p scales with 1/s
+                state["exp_avg"].mul_(1.0 / s)
+                state["exp_avg_sq"].mul_(1.0 / s**2)
+        if bn is not None and bn.running_mean is not None:
+            bn.running_mean.mul_(s)
+            bn.running_var.mul_(s * s)
+    sphere.center = sphere.center * s
+    sphere.radius = 1.0
+    return s
 
 
 class SphereStats:

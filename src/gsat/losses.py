@@ -28,6 +28,7 @@ class LossParams:
     lambda_reg: float = 20.0
     zeta: float = 1e-6
     include_empty: bool = False
+    recon_standardize: bool = True
 
     def __post_init__(self):
         if self.mode not in LOSS_MODES:
@@ -43,6 +44,7 @@ def loss_params(cfg) -> LossParams:
         lambda_reg=cfg.lambda_reg,
         zeta=cfg.zeta,
         include_empty=cfg.include_empty,
+        recon_standardize=cfg.recon_standardize,
     )
 
 
@@ -123,13 +125,24 @@ def anomaly_loss(sq_distance: torch.Tensor, sets: CellSets, zeta: float = 1e-6) 
     return pull_pos + pull_normal + push
 
 
-def reconstruction_loss(recon: torch.Tensor, q: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
+def reconstruction_target(q: torch.Tensor, standardize: bool = True, eps: float = 1e-3) -> torch.Tensor:
+    """The DETACHED q the head receives (N, D), z-scored per feature over the batch's cells when `standardize`."""
+    q = q.detach()
+    if not standardize:
+        return q
+    return (q - q.mean(dim=0)) / (q.std(dim=0, unbiased=False) + eps)
+
+
+def reconstruction_loss(recon: torch.Tensor, q: torch.Tensor, positive: torch.Tensor,
+                        standardize: bool = True) -> torch.Tensor:
     """Eq. 11 as an MSE: squared error averaged over the D feature dims, then over positive cells.
 
-    The target is the DETACHED q the head receives, so the backbone cannot lower this loss by
-    shrinking its features. (Eq. 11's squared norm = D times this value; lambda_recon absorbs it.)
+    The target is the detached q the head receives, z-scored per feature over the batch: the backbone
+    can lower the loss neither by shrinking its features (the authors' defect) nor by scaling them,
+    so the latent must keep the variation of q among positive cells and cannot collapse to a point.
+    (Eq. 11's squared norm = D times this value; lambda_recon absorbs it.)
     """
-    per_cell = (recon - q.detach()).pow(2).mean(dim=1)  # (N,)
+    per_cell = (recon - reconstruction_target(q, standardize)).pow(2).mean(dim=1)  # (N,)
     return masked_mean(per_cell, positive)
 
 
@@ -161,7 +174,7 @@ def gsat_loss(
     sq = (latent - center.to(device=latent.device, dtype=torch.float32)).pow(2).sum(dim=1)  # (N,)
     sets = cell_sets(target, occupied, sq.detach().sqrt(), radius, params.mode, params.include_empty)
     anom = anomaly_loss(sq, sets, params.zeta)
-    rec = reconstruction_loss(recon, q, sets.positive)
+    rec = reconstruction_loss(recon, q, sets.positive, params.recon_standardize)
     reg = regression_loss(tau_pred, target, sets)
     total = params.lambda_anom * anom + params.lambda_recon * rec + params.lambda_reg * reg
     counts = torch.stack([sets.positive.sum(), sets.normal.sum(), sets.anomalous.sum(), sets.unlabeled.sum()])

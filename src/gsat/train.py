@@ -54,7 +54,7 @@ from gsat.data.frame import DataError
 from gsat.data.kitti import atomic_write_text
 from gsat.data.ontology import load_ontology
 from gsat.evaluate import add_semantic, dense, eval_window, json_ready, latent_distance_to, result_with_rates
-from gsat.hypersphere import Hypersphere, SphereStats, hypersphere_params
+from gsat.hypersphere import Hypersphere, SphereStats, hypersphere_params, rescale_latent
 from gsat.losses import LossParams, gsat_loss, loss_params
 from gsat.metrics import BinaryAccumulator
 from gsat.model import GSATNet, build_model
@@ -540,6 +540,9 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         if epoch == 0 and cfg.hypersphere.calibrate_bn:
             calibrate_batch_norm(net, plain_loader, lp.include_empty, dev, info)
         center_updated = hypersphere_pass(net, plain_loader, sphere, epoch, lp.include_empty, dev, info)
+        radius_raw = float(sphere.radius)  # in the latent's units before this epoch's rescale
+        if cfg.hypersphere.unit_radius:
+            rescale_latent(net.head, sphere, optimizer)  # identical on every rank (all-reduced statistics)
         t1 = time.perf_counter()
         # 2. one epoch of joint training on augmented samples
         torch.manual_seed(epoch_seed(tc.seed, epoch, info.rank))  # dropout stream of this epoch and rank
@@ -550,7 +553,8 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         sums = dict(zip(keys, all_sum([float(sums[k]) for k in keys], info, dev), strict=True))
         t2 = time.perf_counter()
         # 3. validation (rank 0) and the epoch record
-        metrics = {"epoch": epoch, "radius": float(sphere.radius), "center_updated": center_updated,
+        metrics = {"epoch": epoch, "radius": float(sphere.radius), "radius_raw": radius_raw,
+                   "center_updated": center_updated,
                    "center_norm": float(sphere.center.norm()), "lr": optimizer.param_groups[0]["lr"]}
         metrics.update({f"train_{k}": sums[k] / max(sums["batches"], 1) for k in TERMS})
         unl = max(sums["n_unlabeled"], 1.0)

@@ -42,6 +42,11 @@ class TraversabilityHead(nn.Module):
             linear_bn_relu_drop(latent_dim, recon_hidden, dropout), nn.Linear(recon_hidden, feature_dim)
         )
 
+    @property
+    def latent_bn(self) -> nn.BatchNorm1d | None:
+        """The batch norm that reads z (branch input), or None without the latent activation."""
+        return self.latent_act[0] if isinstance(self.latent_act, nn.Sequential) else None
+
     def forward(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Cells q (N, D) -> latent z (N, 8), tau (N,) in (0, 1), reconstruction u (N, D)."""
         z = self.encoder(q)  # (N, 8)
