@@ -254,20 +254,3 @@ def test_predictor_layers_come_from_the_pillars(tmp_path, monkeypatch):
     assert np.isnan(empty.traversability).all() and not empty.observed.any()
     one = pred.predict(np.array([[0.01, 0.02, -1.0, 0.5]], np.float32))
     assert one.observed.sum() == 1 and np.isfinite(one.traversability).sum() == 1
-
-
-@pytest.mark.skipif(not hasattr(Config().model, "latent_norm"), reason="model.latent_norm not in this version")
-def test_fused_network_folds_the_latent_normalisation():
-    cfg = Config().model
-    cfg.latent_norm, cfg.latent_init_gain = True, 2.0
-    torch.manual_seed(6)
-    net = build_model(cfg, 20, 16).eval()
-    _randomize_bn(net, 6)
-    pil = pillarize(synthetic_scan(seed=1, n_ground=8000, max_range=3.0), Grid.centered(3.0, 2.4, 0.15))
-    coords = torch.from_numpy(pil.coords.astype(np.int64))
-    args = (torch.from_numpy(pil.features), torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1),
-            torch.from_numpy(pil.counts.astype(np.int64)), 1, torch.zeros(cfg.latent_dim), True)
-    with torch.inference_mode():
-        want, got = net.dense_maps(*args), fuse_for_inference(net).dense_maps(*args)
-    for a, b in zip(want[:3], got[:3], strict=True):
-        torch.testing.assert_close(b, a, atol=1e-5, rtol=0, equal_nan=True)

@@ -92,16 +92,8 @@ def _fuse_conv_block(block: nn.Sequential) -> nn.Sequential:
 
 
 def _latent_linear(encoder: nn.Sequential) -> nn.Linear:
-    """The head's Linear(H, L) producing z, with a trailing non-affine BN of z and fixed scale folded in."""
-    lin = copy.deepcopy(encoder[1])
-    if len(encoder) > 2:  # model.latent_norm: BatchNorm1d(L, affine=False), then z * scale
-        bn = encoder[2]
-        gain = torch.as_tensor(float(getattr(encoder[3], "scale", 1.0)) if len(encoder) > 3 else 1.0)
-        scale = gain / torch.sqrt(bn.running_var + bn.eps)  # (L,)
-        with torch.no_grad():
-            lin.weight.mul_(scale[:, None])
-            lin.bias.copy_((lin.bias - bn.running_mean) * scale)
-    return lin
+    """A copy of the head's Linear(H, L) producing z."""
+    return copy.deepcopy(encoder[1])
 
 
 def sample_aligned(hidden: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,72 @@
+"""GSAT quality on the simulator (issue target): trail world, train on two routes, evaluate on a third; JSON out.
+
+Simulates `--frames` scans per route for each platform (world seed 7, route seeds 100-102), trains GSAT
+with the default configuration for `--epochs` (best.pt by validation F1 on the third route, as the paper
+selects its model on the evaluation set), then scores best.pt against the semantic labels and the
+platform's ground truth, and DEM-Trav (platform preset) on the same cells. Not a timed test: it takes
+minutes (about 4 min per platform at 600 frames and 10 epochs on 2 CPU cores).
+
+    python benchmarks/bench_quality.py --out /tmp/quality --json quality.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+KEYS = ("precision", "recall", "f1", "auroc", "cells")
+
+
+def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, overrides: list[str]) -> dict:
+    """Simulate, train, evaluate one platform; metrics of GSAT (semantic, platform) and DEM-Trav (semantic)."""
+    from gsat.compare import evaluate_method
+    from gsat.config import Config, apply_overrides
+    from gsat.evaluate import evaluate
+    from gsat.sim import simulate
+    from gsat.train import train
+
+    data = out / "data" / platform
+    t0 = time.perf_counter()
+    for i, seq in enumerate(("00", "01", "02")):
+        if not (data / seq / "poses.txt").is_file():
+            simulate(preset="trail", platform=platform, seed=7, frames=frames, sequence=seq, out=data,
+                     route_seed=100 + i, progress=False)
+    t1 = time.perf_counter()
+    run = out / "runs" / platform
+    cfg = apply_overrides(Config(), overrides)
+    summary = train(data, ["00", "01"], ["02"], run, cfg=cfg, seed=seed, epochs=epochs, progress=False)
+    t2 = time.perf_counter()
+    res = {"platform": platform, "frames_per_route": frames, "epochs": epochs, "seed": seed,
+           "best_epoch": summary["best"]["epoch"], "simulate_s": t1 - t0, "train_s": t2 - t1}
+    for gt in ("semantic", "platform"):
+        r = evaluate(run / "best.pt", data, ["02"], gt=gt, cache=run / "cache", progress=False, overrides=overrides)
+        res.update({f"gsat_{gt}_{k}": r[k] for k in KEYS})
+    r = evaluate_method("dem-trav", data, ["02"], cfg, gt="semantic", cache=run / "cache", preset=platform,
+                        progress=False)
+    res.update({f"dem-trav_semantic_{k}": r[k] for k in KEYS if k in r})
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line: --out DIR [--platforms wheeled,legged] [--frames 600] [--epochs 10] [--json OUT]."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("/tmp/gsat-quality"))
+    ap.add_argument("--platforms", default="wheeled,legged")
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--epochs", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args(argv)
+    results = {p: run_platform(a.out, p, a.frames, a.epochs, a.seed, a.set) for p in a.platforms.split(",")}
+    text = json.dumps(results, indent=2, default=float)
+    print(text)
+    if a.json:
+        a.json.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
