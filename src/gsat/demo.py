@@ -34,7 +34,7 @@ class DemoParams:
     """Sizes of the demo (chosen so that the whole run fits in about 10 minutes on 2 CPU cores)."""
 
     world_seed: int = 7
-    frames: int = 150  # per route, 10 Hz
+    frames: int = 240  # per route, 10 Hz (long enough for the operators' excursions off the trail)
     epochs: int = 6
     map_length: float = 8.0  # [m] local maps, as the paper's mapping experiment
     lesta: bool = True
