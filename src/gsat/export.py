@@ -433,7 +433,11 @@ def onnx_session(onnx_path: str | Path, threads: int = 1):
 
 
 def max_output_difference(session, module: nn.Module, pillars: Pillars) -> dict[str, float]:
-    """Largest |onnxruntime - torch| per output on one scan's pillars (NaN positions must agree: else inf)."""
+    """Largest |onnxruntime - torch| / max(1, |torch|) per output on one scan's pillars (NaN positions must agree).
+
+    Absolute below 1 (tau, distances inside a few radii), relative above: latents and distances are in
+    units of the radius, and float32 cannot hold d = 50 r to 1e-4 absolute.
+    """
     args = pillar_inputs(pillars)
     got = session.run(list(OUTPUT_NAMES), {n: a.numpy() for n, a in zip(INPUT_NAMES, args, strict=True)})
     with torch.inference_mode():
@@ -444,7 +448,8 @@ def max_output_difference(session, module: nn.Module, pillars: Pillars) -> dict[
             diffs[name] = float("inf")
             continue
         known = ~np.isnan(w)
-        diffs[name] = float(np.abs(g[known] - w[known]).max()) if known.any() else 0.0
+        err = np.abs(g[known] - w[known]) / np.maximum(1.0, np.abs(w[known]))
+        diffs[name] = float(err.max()) if known.any() else 0.0
     return diffs
 
 
@@ -454,7 +459,7 @@ def export_predictor_onnx(predictor, out: str | Path, opset: int = OPSET, points
 
     The graph is `GSATInference(fuse_for_inference(net))`; the check compares onnxruntime with the
     UNFUSED torch network on `points` (levelled scan (N, >=3); default: `check_points()`), and on a
-    scan with half the pillars (P is dynamic). Raises RuntimeError above `atol`.
+    scan with half the pillars (P is dynamic). Raises RuntimeError above `atol` (absolute below 1, relative above).
     """
     from gsat.data.kitti import atomic_write_bytes
 

@@ -170,3 +170,19 @@ def test_runs_under_autocast():
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         maps = net.dense_maps(batch.features, batch.coords, batch.counts, 2, torch.zeros(8))
     assert torch.isfinite(maps.tau[batch.occupancy]).all()
+
+
+def test_cell_dropout_matches_inverted_dropout_statistics():
+    from gsat.model.head import CellDropout
+
+    torch.manual_seed(0)
+    drop = CellDropout(0.2)
+    x = torch.ones(200_000, 4)
+    y = drop.train()(x)
+    zeroed = (y == 0).float().mean().item()
+    assert abs(zeroed - 0.2) < 0.005
+    assert torch.allclose(y[y != 0], torch.full_like(y[y != 0], 1.25))
+    assert abs(y.mean().item() - 1.0) < 0.01  # expectation preserved
+    assert torch.equal(drop.eval()(x), x)
+    with pytest.raises(ValueError):
+        CellDropout(1.0)

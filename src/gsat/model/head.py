@@ -6,9 +6,33 @@ import torch
 from torch import nn
 
 
+class CellDropout(nn.Module):
+    """Inverted dropout like `nn.Dropout`, with the mask drawn by `torch.rand` (~5x faster than bernoulli_ on CPU).
+
+    The head runs on ~200k cells per batch at 160 x 160; `nn.Dropout`'s bernoulli_ was 10 % of a training step.
+    """
+
+    def __init__(self, p: float = 0.5):
+        super().__init__()
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout probability must lie in [0, 1), got {p}")
+        self.p = float(p)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x with each element zeroed with probability p and the rest scaled by 1 / (1 - p) (training only)."""
+        if not self.training or self.p == 0.0:
+            return x
+        keep = torch.rand(x.shape, device=x.device) >= self.p
+        return x * keep.to(x.dtype) * (1.0 / (1.0 - self.p))
+
+    def extra_repr(self) -> str:
+        """p, as nn.Dropout prints it."""
+        return f"p={self.p}"
+
+
 def linear_bn_relu_drop(d_in: int, d_out: int, dropout: float) -> nn.Sequential:
     """Hidden MLP layer: Linear + BN + ReLU + Dropout (paper: every hidden layer)."""
-    return nn.Sequential(nn.Linear(d_in, d_out), nn.BatchNorm1d(d_out), nn.ReLU(), nn.Dropout(dropout))
+    return nn.Sequential(nn.Linear(d_in, d_out), nn.BatchNorm1d(d_out), nn.ReLU(), CellDropout(dropout))
 
 
 class TraversabilityHead(nn.Module):
@@ -33,7 +57,7 @@ class TraversabilityHead(nn.Module):
             linear_bn_relu_drop(feature_dim, encoder_hidden, dropout), nn.Linear(encoder_hidden, latent_dim)
         )
         self.latent_act = (
-            nn.Sequential(nn.BatchNorm1d(latent_dim), nn.ReLU(), nn.Dropout(dropout))
+            nn.Sequential(nn.BatchNorm1d(latent_dim), nn.ReLU(), CellDropout(dropout))
             if latent_activation
             else nn.Identity()
         )
