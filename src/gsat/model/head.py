@@ -22,8 +22,8 @@ class CellDropout(nn.Module):
         """x with each element zeroed with probability p and the rest scaled by 1 / (1 - p) (training only)."""
         if not self.training or self.p == 0.0:
             return x
-        keep = torch.rand(x.shape, device=x.device) >= self.p
-        return x * keep.to(x.dtype) * (1.0 / (1.0 - self.p))
+        mask = (torch.rand(x.shape, device=x.device) >= self.p).to(x.dtype).mul_(1.0 / (1.0 - self.p))
+        return x * mask  # one multiply forward and one backward
 
     def extra_repr(self) -> str:
         """p, as nn.Dropout prints it."""
