@@ -54,3 +54,36 @@ def test_collate_rejects_mismatched_grids():
         collate([p0, p1], [g0, g1])
     with pytest.raises(ValueError):
         collate([], [])
+
+
+def test_compact_batches_give_the_same_network_output_as_padded_ones():
+    from gsat.bev import Grid, pillar_points
+    from gsat.config import ModelConfig
+    from gsat.model import build_model
+
+    grid = Grid.centered(4.8, 3.6, 0.15)
+    rng = np.random.default_rng(3)
+    scans = [np.c_[rng.uniform(-2.4, 2.4, (n, 2)), rng.uniform(-1.5, 0.5, n)].astype(np.float32) for n in (4000, 900)]
+    compact = [pillar_points(s, grid, max_points=8, seed=1) for s in scans]
+    sup = [np.full(grid.shape, -1.0, np.float32)] * 2
+    a, b = collate(compact, sup), collate([c.padded() for c in compact], sup)
+    assert a.features.shape == (sum(int(c.counts.sum()) for c in compact), 7) and b.features.dim() == 3
+    torch.testing.assert_close(a.features, b.features[point_mask_of(b)])
+    torch.manual_seed(0)
+    net = build_model(ModelConfig(), grid.nx, grid.ny)
+    for mode in (net.train, net.eval):
+        mode()
+        torch.manual_seed(1)
+        qa = net.feature_map(a.features, a.coords, a.counts, 2)
+        torch.manual_seed(1)
+        qb = net.feature_map(b.features, b.coords, b.counts, 2)
+        torch.testing.assert_close(qa, qb)
+    with pytest.raises(ValueError, match="mix"):
+        collate([compact[0], compact[1].padded()], sup)
+
+
+def point_mask_of(batch):
+    """Mask (P, M) of the real points of a padded batch."""
+    from gsat.model.pillar_encoder import point_mask
+
+    return point_mask(batch.counts, batch.features.shape[1])

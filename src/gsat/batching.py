@@ -8,14 +8,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from gsat.bev import Grid, Pillars
+from gsat.bev import Grid, PillarPoints, Pillars
 
 
 @dataclass
 class BatchItem:
     """One sample ready for collation: its pillars, supervision grid G and optional BEV labels."""
 
-    pillars: Pillars
+    pillars: Pillars | PillarPoints  # padded, or compact (training: no (P, M, 7) tensor to build and ship)
     supervision: np.ndarray  # (nx, ny) float32, -1 = unvisited, else mean tau
     labels: np.ndarray | None = None  # (nx, ny) uint8 BEV classes 0 unknown / 1 normal / 2 anomalous
 
@@ -24,7 +24,7 @@ class BatchItem:
 class Batch:
     """A collated batch; pillars of all samples concatenated, cell grids stacked."""
 
-    features: torch.Tensor  # (P_total, M, 7) float32, zero-padded beyond counts
+    features: torch.Tensor  # (P_total, M, 7) float32 zero-padded beyond counts, or (K_total, 7) real points
     coords: torch.Tensor  # (P_total, 3) int64 [b, ix, iy]
     counts: torch.Tensor  # (P_total,) int64 points per pillar (>= 1, <= M)
     supervision: torch.Tensor  # (B, nx, ny) float32, -1 = unvisited
@@ -65,11 +65,15 @@ class Batch:
 
 
 def collate(
-    pillars: Sequence[Pillars],
+    pillars: Sequence[Pillars | PillarPoints],
     supervision: Sequence[np.ndarray],
     labels: Sequence[np.ndarray] | None = None,
 ) -> Batch:
-    """Concatenate B samples' pillars (batch index prepended to coords) and stack their grids."""
+    """Concatenate B samples' pillars (batch index prepended to coords) and stack their grids.
+
+    `PillarPoints` give features (K_total, 7): the real points of all pillars, pillar-major; `Pillars` give
+    the padded (P_total, M, 7). All samples of a batch must be of one kind.
+    """
     if len(pillars) == 0:
         raise ValueError("collate: empty list of samples")
     if len(supervision) != len(pillars) or (labels is not None and len(labels) != len(pillars)):
@@ -80,11 +84,13 @@ def collate(
             raise ValueError(f"collate: sample {i} uses grid {p.grid}, sample 0 uses {grid}")
         if supervision[i].shape != grid.shape:
             raise ValueError(f"collate: supervision {i} has shape {supervision[i].shape}, grid is {grid.shape}")
+    if len({type(p) for p in pillars}) > 1:
+        raise ValueError("collate: mix of padded Pillars and compact PillarPoints in one batch")
     sizes = np.array([len(p.counts) for p in pillars])  # (B,) pillars per sample
     b = np.repeat(np.arange(len(pillars)), sizes)  # (P_total,)
     xy = np.concatenate([p.coords for p in pillars], axis=0).astype(np.int64)  # (P_total, 2)
     coords = torch.from_numpy(np.concatenate([b[:, None], xy], axis=1))  # (P_total, 3)
-    features = torch.from_numpy(np.concatenate([p.features for p in pillars], axis=0))  # (P_total, M, 7)
+    features = torch.from_numpy(np.concatenate([p.features for p in pillars], axis=0))  # (P_total, M, 7) | (K, 7)
     counts = torch.from_numpy(np.concatenate([p.counts for p in pillars]).astype(np.int64))
     sup = torch.from_numpy(np.stack([np.asarray(g, dtype=np.float32) for g in supervision]))  # (B, nx, ny)
     occ = torch.zeros(sup.shape, dtype=torch.bool)

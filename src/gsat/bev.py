@@ -201,20 +201,16 @@ class PillarPoints:
     max_points: int
     _cells: np.ndarray | None = field(default=None, repr=False)  # (P,) int64 linear index, see `cell_index`
 
-    def padded(self) -> Pillars:
-        """The zero-padded pillar tensor (P, M, 7) of eq. 4: [x_l, y_l, z, x_l - mean, y_l - mean, z - mean, sigma]."""
+    def point_features(self) -> np.ndarray:
+        """Features (K, 7) float32 of the kept points, pillar-major, in the columns of `padded()`."""
         from scipy.linalg.blas import sgemm  # local: keeps `import gsat.bev` light
 
-        m, n_pil = self.max_points, len(self.counts)
+        n_pil = len(self.counts)
         if n_pil == 0:
-            return Pillars(np.zeros((0, m, N_FEATURES), np.float32), self.coords, self.counts, self.grid)
+            return np.zeros((0, N_FEATURES), np.float32)
         table = np.zeros((n_pil, N_FEATURES), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0]
         table[:, 3:] = self.offsets
-        counts = self.counts.astype(np.int64)
-        kept_start = np.cumsum(counts) - counts  # (P,) first kept point of each pillar
-        kpid = np.repeat(np.arange(n_pil), counts)  # (K,) pillar of each kept point
-        slot = (np.arange(0, n_pil * m, m) - kept_start)[kpid]  # kept point j of pillar p -> row p * M + j
-        slot += np.arange(len(kpid))
+        kpid = np.repeat(np.arange(n_pil), self.counts.astype(np.int64))  # (K,) pillar of each kept point
         # Rows (K, 7) = table[kpid] + [xl yl z] @ _SPREAD by BLAS (exact: products with 1 and 0), in blocks
         # small enough that OpenBLAS stays on this thread (its spinning helpers stall a loaded machine).
         pts = self.points
@@ -222,6 +218,24 @@ class PillarPoints:
         for i in range(0, len(kpid), _BLAS_ROWS):
             blk = slice(i, i + _BLAS_ROWS)
             sgemm(1.0, _SPREAD.T, pts[:, blk].T, beta=1.0, c=feat[blk].T, trans_b=1, overwrite_c=1)
+        return feat
+
+    @property
+    def features(self) -> np.ndarray:
+        """= `point_features()` (K, 7): what a training batch carries instead of the padded (P, M, 7) tensor."""
+        return self.point_features()
+
+    def padded(self) -> Pillars:
+        """The zero-padded pillar tensor (P, M, 7) of eq. 4: [x_l, y_l, z, x_l - mean, y_l - mean, z - mean, sigma]."""
+        m, n_pil = self.max_points, len(self.counts)
+        if n_pil == 0:
+            return Pillars(np.zeros((0, m, N_FEATURES), np.float32), self.coords, self.counts, self.grid)
+        counts = self.counts.astype(np.int64)
+        kept_start = np.cumsum(counts) - counts  # (P,) first kept point of each pillar
+        kpid = np.repeat(np.arange(n_pil), counts)  # (K,) pillar of each kept point
+        slot = (np.arange(0, n_pil * m, m) - kept_start)[kpid]  # kept point j of pillar p -> row p * M + j
+        slot += np.arange(len(kpid))
+        feat = self.point_features()
         features = np.zeros((n_pil, m, N_FEATURES), dtype=np.float32)
         row = np.dtype((np.void, 4 * N_FEATURES))  # one 28-byte feature row, scattered as a unit
         np.put(features.view(row).reshape(-1), slot, feat.view(row).reshape(-1))

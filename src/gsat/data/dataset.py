@@ -24,7 +24,7 @@ from torch.utils.data import Dataset, Sampler
 
 from gsat.augment import AugmentParams, augment
 from gsat.batching import BatchItem
-from gsat.bev import Grid, crop_points, pillarize, project_labels
+from gsat.bev import Grid, crop_points, pillar_points, project_labels
 from gsat.data.frame import DataError, Frame
 from gsat.data.kitti import write_sequence
 from gsat.data.ontology import Ontology
@@ -172,7 +172,7 @@ class SampleDataset(Dataset):
             points, traj, _ = augment(points, traj, aug_rng, p.augment)
         else:
             pil_rng = np.random.default_rng([p.pillar_seed, i])  # the same pillars every pass
-        pillars = pillarize(points, p.grid, p.z_min, p.z_max, p.max_points, pil_rng)
+        pillars = pillar_points(points, p.grid, p.z_min, p.z_max, p.max_points, pil_rng)  # compact: (K, 7) in a batch
         if use_cache:
             g = arr["supervision"]  # (nx, ny) float32, -1 unvisited
         else:

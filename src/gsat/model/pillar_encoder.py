@@ -33,10 +33,14 @@ class PillarEncoder(nn.Module):
         self.channels = channels
 
     def forward(self, features: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
-        """Pillar features (P, C) from points (P, M, 7), real points first, and counts (P,) >= 1."""
+        """Pillar features (P, C) from counts (P,) >= 1 and points: padded (P, M, 7), real points first, or the
+        real points alone (K, 7), pillar-major (a training batch from `PillarPoints`, no padding to strip)."""
         if exporting():
             return self.forward_dense(features, counts)
-        real = features[point_mask(counts, features.shape[1])]  # (N_real, 7), pillar-major, contiguous
+        if features.dim() == 2:
+            real = features  # (K, 7)
+        else:
+            real = features[point_mask(counts, features.shape[1])]  # (K, 7), pillar-major, contiguous
         x = torch.relu(self.bn(self.linear(real)))  # (N_real, C)
         # Segments = pillars (counts >= 1 each): ~3x faster fwd+bwd on CPU than scatter_reduce amax.
         # float32 for the reduction (no-op on CPU; under CUDA autocast x may be fp16).
