@@ -1,5 +1,6 @@
 """Pillar encoder masking, its BN statistics, and the batched scatter to the BEV canvas."""
 
+import pytest
 import torch
 
 from gsat.model.pillar_encoder import PillarEncoder, point_mask, scatter_to_canvas
@@ -64,3 +65,30 @@ def test_export_path_equals_the_sparse_path_in_eval():
     enc(features, counts)  # one training step moves the running statistics away from 0 / 1
     enc.eval()
     torch.testing.assert_close(enc.forward_dense(features, counts), enc(features, counts))
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_max_before_batch_norm_equals_batch_norm_on_every_point(train):
+    from gsat.model.pillar_encoder import PillarEncoder
+
+    torch.manual_seed(0)
+    enc, ref = PillarEncoder(7, 16), PillarEncoder(7, 16)
+    with torch.no_grad():
+        enc.bn.weight.uniform_(-1.5, 1.5)  # negative scales take the min branch
+        enc.bn.bias.uniform_(-0.5, 0.5)
+        enc.bn.running_mean.uniform_(-0.2, 0.2)
+        enc.bn.running_var.uniform_(0.5, 2.0)
+    ref.load_state_dict(enc.state_dict())
+    enc.train(train), ref.train(train)
+    counts = torch.randint(1, 9, (300,))
+    x = torch.randn(int(counts.sum()), 7) * torch.tensor([0.05, 0.05, 1.0, 0.03, 0.03, 0.2, 0.1]) + 0.3
+    a = enc.encode_points(x, counts)
+    b = ref.encode_points_reference(x, counts)
+    torch.testing.assert_close(a, b, atol=2e-5, rtol=1e-4)
+    g = torch.randn_like(a)
+    (a * g).sum().backward()
+    (b * g).sum().backward()
+    for pa, pb in zip(enc.parameters(), ref.parameters(), strict=True):
+        torch.testing.assert_close(pa.grad, pb.grad, atol=2e-4, rtol=1e-3)
+    for name in ("running_mean", "running_var", "num_batches_tracked"):
+        torch.testing.assert_close(getattr(enc.bn, name), getattr(ref.bn, name), atol=1e-5, rtol=1e-4)

@@ -41,9 +41,52 @@ class PillarEncoder(nn.Module):
             real = features  # (K, 7)
         else:
             real = features[point_mask(counts, features.shape[1])]  # (K, 7), pillar-major, contiguous
-        x = torch.relu(self.bn(self.linear(real)))  # (N_real, C)
+        return self.encode_points(real, counts)
+
+    def encode_points(self, real: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+        """max over each pillar's points of ReLU(BN(W x)), from real points (K, 7) and counts (P,): (P, C).
+
+        BN + ReLU is a monotone map per channel (increasing where the BN scale gamma / sigma >= 0,
+        decreasing elsewhere), so the max over a pillar's points is taken of W x first (its min where
+        the scale is negative) and BN + ReLU run on the P pillars instead of the K points. The BN
+        statistics over the points come from the 7 x 7 moments of x (mean W m, variance diag(W S W^T)),
+        with BatchNorm1d's running-statistics update. Same values and gradients as BN on every point,
+        cheaper forward + backward (BN on ~700k points x 16 was a fifth of a training step).
+        """
+        bn = self.bn
+        w = self.linear.weight.float()  # (C, 7)
+        if bn.training or not bn.track_running_stats or bn.running_mean is None:
+            x = real.detach().float()
+            m = x.mean(dim=0)  # (7,)
+            xc = x - m
+            cov = xc.T @ xc / max(len(x), 1)  # (7, 7) population covariance
+            mean = w @ m  # (C,)
+            var = ((w @ cov) * w).sum(dim=1).clamp(min=0.0)  # (C,) = diag(W cov W^T)
+            if bn.training and bn.track_running_stats:
+                self._update_running_stats(mean.detach(), var.detach(), len(x))
+        else:
+            mean, var = bn.running_mean, bn.running_var
+        scale = bn.weight.float() / torch.sqrt(var + bn.eps)  # (C,)
+        shift = bn.bias.float() - mean * scale  # (C,)
         # Segments = pillars (counts >= 1 each): ~3x faster fwd+bwd on CPU than scatter_reduce amax.
-        # float32 for the reduction (no-op on CPU; under CUDA autocast x may be fp16).
+        sign = torch.where(scale >= 0, 1.0, -1.0).detach()  # (C,): max of W x, or of -W x where scale < 0
+        t = real.float() @ (w * sign[:, None]).T  # (K, C) sign * W x; float32 for the reduction under autocast
+        best = torch.segment_reduce(t, "max", lengths=counts, unsafe=True)  # (P, C)
+        return torch.relu(best * (scale * sign) + shift)  # (P, C); scale * sign = |scale|
+
+    @torch.no_grad()
+    def _update_running_stats(self, mean: torch.Tensor, var: torch.Tensor, n: int) -> None:
+        """BatchNorm1d's update of running mean / unbiased variance (momentum, or cumulative with None)."""
+        bn = self.bn
+        bn.num_batches_tracked += 1
+        f = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
+        unbiased = var * (n / max(n - 1, 1))
+        bn.running_mean.mul_(1.0 - f).add_(mean.to(bn.running_mean.dtype), alpha=f)
+        bn.running_var.mul_(1.0 - f).add_(unbiased.to(bn.running_var.dtype), alpha=f)
+
+    def encode_points_reference(self, real: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+        """The straightforward max over points of ReLU(BN(W x)) (BN on every point); tests compare against it."""
+        x = torch.relu(self.bn(self.linear(real)))  # (K, C)
         return torch.segment_reduce(x.float(), "max", lengths=counts, unsafe=True)  # (P, C)
 
     def forward_dense(self, features: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
