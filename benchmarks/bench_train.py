@@ -1,9 +1,10 @@
 """Training throughput (samples/s) on a 160 x 160 grid (24 m at 0.15 m), batch 12, ~60k-point scans; JSON out.
 
-Measures the training pass exactly as `gsat train` runs it: DataLoader workers reading the compressed
-sample cache, augmentation (flip, yaw, RANSAC pitch), pillarization, rasterising G, collation, forward,
-joint loss, backward and the Adam step. Also reported: the hypersphere pass and validation per sample,
-the per-stage cost of one sample's data path, and one model step without data loading.
+Measures the training pass exactly as `gsat train` runs it: data loading (in the main process on <= 2
+cores) reading the sample cache, augmentation (flip, yaw, RANSAC pitch), pillarization, rasterising G,
+collation, forward, joint loss, backward and the Adam step. Also reported: the hypersphere pass and
+validation per sample, the per-stage cost of one sample's data path, and one model step without data
+loading.
 """
 
 from __future__ import annotations
@@ -144,7 +145,7 @@ def main() -> None:
         "grid": [160, 160],
         "batch_size": cfg.train.batch_size,
         "samples_per_epoch": n,
-        "workers": data_workers(cfg.train.workers),
+        "workers": data_workers(cfg.train.workers, "cpu"),
         "threads": threads,
         "cpus": os.cpu_count(),
         "machine": platform.processor() or platform.machine(),

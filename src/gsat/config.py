@@ -112,7 +112,7 @@ class TrainConfig:
     batch_size: int = 12
     epochs: int = 100
     seed: int = 0
-    workers: int = -1  # DataLoader workers per loader (-1 = auto: half the cores, 1 to 8)
+    workers: int = -1  # DataLoader workers per loader (-1 = auto: 0 on a <= 2-core CPU run, else half the cores)
     threads: int = 0  # torch intra-op threads of training (0 = auto: on CPU the cores the workers leave free)
     amp: bool = True  # used on CUDA only
     device: str = "auto"  # auto | cpu | cuda | cuda:N

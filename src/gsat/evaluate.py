@@ -314,7 +314,7 @@ def evaluate(
             seq_dir = Path(index.get("source", Path(data) / s))
             truths[s] = load_platform_truth(seq_dir, platform, Path(world) if world else None)
     batch_size = cfg.train.batch_size
-    loader = make_loader(dataset, range(len(dataset)), batch_size, data_workers(cfg.train.workers), dev,
+    loader = make_loader(dataset, range(len(dataset)), batch_size, data_workers(cfg.train.workers, dev), dev,
                          collate_with_classes, persistent=False)
     acc = BinaryAccumulator()
     per_class: dict = {}

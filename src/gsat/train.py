@@ -127,13 +127,20 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def data_workers(workers: int) -> int:
-    """DataLoader workers: `workers` when >= 0, else half the cores (1 to 8).
+def data_workers(workers: int, device: torch.device | str | None = None) -> int:
+    """DataLoader workers: `workers` when >= 0; else none on a CPU-only run with <= 2 cores, half the cores (1-8).
 
-    Measured on 2 cores, 160 x 160 grid: one worker keeps up with the model (a batch in ~0.25 s against
-    ~0.6 s per step) and 1 worker + 1 thread trained at 16.5 samples/s, 2 workers + 1 thread at 10-12.
+    Measured on 2 cores, 160 x 160 grid, compact batches: the data path costs ~11 ms per sample and the
+    model ~24 ms per sample on 2 threads, so loading in the main process with both cores computing
+    trained at 29.5 samples/s, 1 worker + 1 thread at 25.3, 1 worker + 2 threads at 25.0 (the worker
+    and the OpenMP threads stall each other). With an accelerator or more cores, workers pay off.
     """
-    return workers if workers >= 0 else min(8, max(1, usable_cores() // 2))
+    if workers >= 0:
+        return workers
+    cores = usable_cores()
+    if cores <= 2 and (device is None or torch.device(device).type == "cpu"):
+        return 0
+    return min(8, max(1, cores // 2))
 
 
 def intra_op_threads(threads: int, workers: int, device: torch.device) -> int:
@@ -147,7 +154,7 @@ def intra_op_threads(threads: int, workers: int, device: torch.device) -> int:
         return threads
     if device.type != "cpu":
         return 0
-    return max(1, usable_cores() - data_workers(workers))
+    return max(1, usable_cores() - data_workers(workers, device))
 
 
 @contextlib.contextmanager
@@ -484,7 +491,7 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
     plain_set = SampleDataset(cache, train_seqs, sample_params(cfg, grid, train=False, labels=False), ontology)
     sampler = EpochSampler(DistributedSampler(train_set, num_replicas=info.world, rank=info.rank, shuffle=True,
                                               seed=tc.seed, drop_last=False))
-    workers = data_workers(tc.workers)
+    workers = data_workers(tc.workers, dev)
     train_loader = make_loader(train_set, sampler, tc.batch_size, workers, dev)
     plain_loader = make_loader(plain_set, range(info.rank, len(plain_set), info.world), tc.batch_size, workers, dev)
     val_loader = None

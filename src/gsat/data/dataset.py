@@ -144,7 +144,7 @@ class SampleDataset(Dataset):
     def _load(self, i: int, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
         path = self.files[i]
         try:
-            with np.load(path) as z:  # members are decompressed only when read
+            with np.load(path) as z:  # members are read only when accessed
                 return {k: z[k] for k in keys if k in z.files}
         except (OSError, ValueError, EOFError) as exc:
             raise DataError(f"{path}: cannot read cached sample ({exc}); run `gsat prepare --force`") from exc

@@ -1,4 +1,4 @@
-"""On-disk cache of prepared samples (`gsat prepare`): one compressed npz per sample plus an index.
+"""On-disk cache of prepared samples (`gsat prepare`): one npz per sample plus an index.
 
 Layout: CACHE/<sequence>/<scan index:06d>.npz with arrays
   points (N, 4) float32 levelled, traj (K, 4) float32, tau (K,) float32, semantic (N,) uint16 (optional),
@@ -27,7 +27,11 @@ def sample_path(cache: Path, sequence: str, index: int) -> Path:
 
 
 def save_sample(path: Path, sample: Sample, supervision: np.ndarray, bev_labels: np.ndarray | None) -> None:
-    """Write one sample (and its precomputed grids) atomically as a compressed npz."""
+    """Write one sample (and its precomputed grids) atomically as an npz.
+
+    Uncompressed: LiDAR floats deflate by only ~13 %, and inflating them cost ~5 ms per sample, a sixth
+    of a training step at 160 x 160 on 2 cores. Compressed caches of earlier versions still load.
+    """
     arrays = {
         "points": np.asarray(sample.points, np.float32),
         "traj": np.asarray(sample.traj, np.float32).reshape(-1, 4),
@@ -40,7 +44,7 @@ def save_sample(path: Path, sample: Sample, supervision: np.ndarray, bev_labels:
     if bev_labels is not None:
         arrays["bev_labels"] = np.asarray(bev_labels, np.uint8)
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    np.savez(buf, **arrays)
     atomic_write_bytes(Path(path), buf.getvalue())
 
 
