@@ -4,7 +4,7 @@ Simulates `--frames` scans per route for each platform (world seed 7, route seed
 with the default configuration for `--epochs` (best.pt by validation F1 on the third route, as the paper
 selects its model on the evaluation set), then scores best.pt against the semantic labels and the
 platform's ground truth, and DEM-Trav (platform preset) on the same cells. Not a timed test: it takes
-minutes (about 4 min per platform at 600 frames and 10 epochs on 2 CPU cores).
+minutes (about 2 min per platform at 600 frames and 10 epochs on 2 CPU cores, simulation excluded).
 
     python benchmarks/bench_quality.py --out /tmp/quality --json quality.json
 """
