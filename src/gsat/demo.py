@@ -34,7 +34,7 @@ class DemoParams:
     """Sizes of the demo (chosen so that the whole run fits in about 10 minutes on 2 CPU cores)."""
 
     world_seed: int = 7
-    frames: int = 240  # per route, 10 Hz (long enough for the operators' excursions off the trail)
+    frames: int = 400  # per route, 10 Hz (long enough for the operators' excursions off the trail)
     epochs: int = 6
     map_length: float = 8.0  # [m] local maps, as the paper's mapping experiment
     lesta: bool = True
@@ -110,8 +110,12 @@ def platform_stage(out: Path, platform: str, cfg: Config, p: DemoParams) -> dict
                     progress=False)
     cache = ensure_cache(data, train_seqs + eval_seqs, run / "cache", cfg, progress=False)
     results: dict = {}
+    # best.pt is chosen by the sphere's F1 (d <= r, semantic); the tau head keeps learning after that epoch
+    # (platform F1 of tau 0.13 at best.pt, epoch 0, vs 0.80 at last.pt, epoch 5, in one run), so tau-based
+    # outputs (platform scores, maps) use last.pt, as the navigation benchmark does.
+    tau_ckpt = {"semantic": run / "best.pt", "platform": run / "last.pt"}
     for gt in ("semantic", "platform"):
-        results[("gsat", gt)] = evaluate(run / "best.pt", cache, eval_seqs, gt=gt, progress=False)
+        results[("gsat", gt)] = evaluate(tau_ckpt[gt], cache, eval_seqs, gt=gt, progress=False)
     eval_grid = Grid.centered(cfg.evaluation.length_x, cfg.evaluation.length_y, cfg.evaluation.resolution)
     z = (cfg.grid.z_min, cfg.grid.z_max)
     from gsat.baselines.dem_trav import dem_trav_preset
@@ -127,7 +131,7 @@ def platform_stage(out: Path, platform: str, cfg: Config, p: DemoParams) -> dict
         for gt in ("semantic", "platform"):
             results[(name, gt)] = evaluate_predictor(pred, cache, eval_seqs, cfg, gt, cache, platform, progress=False)
     map_grid = Grid.centered(p.map_length, p.map_length, cfg.grid.resolution)
-    predictors = {"GSAT": GSATPredictor.from_checkpoint(run / "best.pt", map_grid), **{
+    predictors = {"GSAT": GSATPredictor.from_checkpoint(tau_ckpt["platform"], map_grid), **{
         {"dem-trav": "DEM-Trav", "lesta": "LeSTA"}[k]: v for k, v in baselines.items()}}
     maps = _map_route(out, platform, data, eval_seqs[0], predictors, map_grid)
     return {"platform": platform, "summary": summary, "results": results, "run": run, **sim, **maps,
@@ -167,7 +171,9 @@ def write_report(out: Path, inspected: dict, stages: list[dict], seconds: float)
         "Evaluation route of each platform (a route not used for training), 12 m x 12 m at 0.15 m. "
         "'semantic': RELLIS-3D-style labels (normal = dirt, grass, asphalt, concrete, puddle, mud); "
         "'platform': the simulator's expected tau of the platform (traversable when >= 0.5). "
-        "All methods are scored on exactly the same cells.").table(
+        "All methods are scored on exactly the same cells. GSAT: 'semantic' scores the hypersphere split "
+        "(d <= r) of best.pt, chosen by validation F1; 'platform' and the maps use the tau head of last.pt, "
+        "which keeps learning after the sphere's best epoch.").table(
         ["platform", "method", "ground truth", "precision", "recall", "F1", "AUROC", "cells"], rows))
     for st in stages:
         sec = Section(f"{st['platform'].capitalize()} platform")
