@@ -143,3 +143,26 @@ def test_prepare_records_husky_drives_and_splits(tmp_path, monkeypatch):
     assert sim["config"]["drive"]["excursion_share"] == 0.8 and legged["off_trail_cost"] == 0.3  # RECORD_OVERRIDES
     again = prepare_nav_models(tmp_path, world_seed_train=11, sequences=2, frames=6, epochs=3, progress=False)
     assert all(s.get("skipped") for s in again["sequences"])  # recorded drives are reused
+
+
+def test_cli_prepare_trains_the_models_then_runs_or_stops(tmp_path, monkeypatch, capsys):
+    from gsat.cli import main
+
+    calls = {}
+
+    def fake_prepare(out, **kw):
+        calls["prepare"] = (str(out), kw)
+        return {"gsat_checkpoint": "g.pt", "lesta_checkpoint": "l.pt", "train_seqs": ["00"], "val_seqs": ["01"]}
+
+    monkeypatch.setattr("gsat.navigate.prepare_nav_models", fake_prepare)
+    monkeypatch.setattr("gsat.navigate.navigate", lambda **kw: calls.setdefault("navigate", kw) and {"table": "T"})
+    models = str(tmp_path / "m")
+    assert main(["navigate", "--prepare", "--models", models, "--trials", "0", "--frames", "6", "--sequences",
+                 "2", "--epochs", "1", "--train-world-seed", "11"]) == 0
+    out, kw = calls["prepare"]
+    assert out == models and kw == {"world_seed_train": 11, "sequences": 2, "frames": 6, "epochs": 1, "seed": 0,
+                                    "device": "cpu"}
+    assert "navigate" not in calls and "g.pt" in capsys.readouterr().out
+    assert main(["navigate", "--all", "--prepare", "--models", models, "--trials", "2"]) == 0
+    assert calls["navigate"]["models"] == models and calls["navigate"]["trials"] == 2
+    assert main(["navigate", "--prepare"]) == 2  # needs --models

@@ -349,9 +349,18 @@ def cmd_bench(args) -> int:
 
 
 def cmd_navigate(args) -> int:
-    """Closed-loop DWA navigation benchmark in the simulator (paper Table III)."""
-    from gsat.navigate import navigate
+    """Closed-loop DWA navigation benchmark in the simulator (paper Table III); --prepare trains the models first."""
+    from gsat.navigate import navigate, prepare_nav_models
 
+    if args.prepare:
+        if not args.models:
+            raise CommandError("--prepare needs --models DIR (where the recordings and models are written)")
+        manifest = prepare_nav_models(args.models, world_seed_train=args.train_world_seed, sequences=args.sequences,
+                                      frames=args.frames, epochs=args.epochs, seed=args.seed, device=args.device)
+        print(f"models in {args.models}: GSAT {manifest['gsat_checkpoint']}, LeSTA {manifest['lesta_checkpoint']} "
+              f"(trained on {', '.join(manifest['train_seqs'])}, validated on {', '.join(manifest['val_seqs'])})")
+        if args.trials == 0:
+            return 0
     result = navigate(method="all" if args.all else args.method, checkpoint=args.checkpoint,
                       lesta_checkpoint=args.lesta_checkpoint, world_seed=args.world_seed, trials=args.trials,
                       json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set)
@@ -576,7 +585,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("navigate", help="closed-loop DWA navigation benchmark (paper Table III)",
-                       epilog="example: gsat navigate --all --models nav/ --world-seed 1 --trials 10 --png nav.png")
+                       epilog="example: gsat navigate --all --models nav/ --prepare --world-seed 1 --trials 10 "
+                              "--png nav.png")
     p.add_argument("--method", choices=["gsat", "dem-trav", "lesta"], default="gsat")
     p.add_argument("--all", action="store_true", help="the three methods on the same trials")
     p.add_argument("--checkpoint", help="GSAT checkpoint (default: from --models)")
@@ -588,6 +598,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json")
     p.add_argument("--png")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[])
+    g = p.add_argument_group("training the models first (--prepare; the protocol: hill world, 80/20 split)")
+    g.add_argument("--prepare", action="store_true",
+                   help="record the Husky's drives and train GSAT and LeSTA into --models (kept if already there), "
+                        "then run the benchmark (none with --trials 0)")
+    g.add_argument("--train-world-seed", type=int, default=100, help="world of the recordings")
+    g.add_argument("--sequences", type=int, default=5, help="recorded sequences (the last 20 %% validate)")
+    g.add_argument("--frames", type=int, default=1200, help="frames per recorded sequence")
+    g.add_argument("--epochs", type=int, default=25, help="GSAT training epochs")
+    g.add_argument("--device", default="cpu", help="training device: cpu | cuda | auto")
     p.set_defaults(func=cmd_navigate)
 
     p = sub.add_parser("demo", help="run the pipeline on built-in data (what `make demo` runs)")
