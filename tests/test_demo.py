@@ -19,3 +19,18 @@ def test_demo_end_to_end_reduced(rellis_scan, tmp_path):
                 assert 0.0 <= metrics[f"{platform}_{method}_{gt}_f1"] <= 1.0
         assert (out / f"maps_{platform}.png").is_file() and (out / f"world_{platform}.png").is_file()
     assert set(result["files"]) >= {"report_html", "report_md", "scan_bev", "metrics"}
+
+
+def test_demo_runs_without_the_fixtures(tmp_path, monkeypatch):
+    import pytest
+
+    from gsat.data.frame import DataError
+
+    monkeypatch.setattr("gsat.demo.fixture", lambda name: None)  # a fresh machine without ../shared
+    cfg = apply_overrides(Config(), ["train.batch_size=4", "train.workers=0"])
+    out = tmp_path / "demo"
+    result = run_demo(out, config=cfg, params=DemoParams(frames=30, epochs=1, lesta=False))
+    md = (out / "report.md").read_text()
+    assert "Not included" in md and "Metrics" in md and "scan_bev" not in result["files"]
+    with pytest.raises(DataError, match="fixture"):
+        run_demo(tmp_path / "inspect", config=cfg, full=False)

@@ -42,12 +42,14 @@ class DemoParams:
 
 
 def inspect_stage(out: Path, scan: Path | None, cfg: Config) -> dict:
-    """Inspect a real scan (the RELLIS-3D fixture by default): BEV label picture and statistics."""
+    """Inspect a real scan (the RELLIS-3D fixture by default): BEV label picture and statistics; {} without one."""
     from gsat.viz.bev import save_bev_labels
 
     scan = scan or fixture(DEFAULT_SCAN)
-    if scan is None:
-        raise DataError(f"no scan given and the fixture {DEFAULT_SCAN} is not available; pass --scan FILE.bin")
+    if scan is None:  # a fresh machine without ../shared/fixtures: the rest of the demo needs no real data
+        log.warning("no scan given and the fixture %s is not available: skipping the real-scan stage "
+                    "(pass --scan FILE.bin to include one)", DEFAULT_SCAN)
+        return {}
     label_path = scan.with_suffix(".label")
     points, semantic, _ = read_scan_returns(scan, label_path if label_path.is_file() else None)
     grid = Grid.centered(cfg.grid.length_x, cfg.grid.length_y, cfg.grid.resolution)
@@ -155,13 +157,17 @@ def write_report(out: Path, inspected: dict, stages: list[dict], seconds: float)
     from gsat.viz.training import plot_training_curves
 
     sections = []
-    rep = inspected["report"]
-    sec = Section("Real RELLIS-3D scan").text(
-        f"{Path(rep['scan']).name}: {rep['returns']} returns, {rep['cells_occupied']} occupied cells of "
-        f"{rep['cells_total']} on the {rep['grid']['nx']} x {rep['grid']['ny']} grid.")
-    if "cells_per_label" in rep:
-        sec.table(["BEV label", "cells"], [[k, v] for k, v in rep["cells_per_label"].items()])
-    sections.append(sec.figure(inspected["scan_bev"], "BEV labels of the real scan and points per cell"))
+    if "report" in inspected:
+        rep = inspected["report"]
+        sec = Section("Real RELLIS-3D scan").text(
+            f"{Path(rep['scan']).name}: {rep['returns']} returns, {rep['cells_occupied']} occupied cells of "
+            f"{rep['cells_total']} on the {rep['grid']['nx']} x {rep['grid']['ny']} grid.")
+        if "cells_per_label" in rep:
+            sec.table(["BEV label", "cells"], [[k, v] for k, v in rep["cells_per_label"].items()])
+        sections.append(sec.figure(inspected["scan_bev"], "BEV labels of the real scan and points per cell"))
+    else:
+        sections.append(Section("Real RELLIS-3D scan").text(
+            f"Not included: the fixture {DEFAULT_SCAN} is not on this machine; `gsat demo --scan FILE.bin` adds one."))
     rows = []
     for st in stages:
         for (method, gt), r in st["results"].items():
@@ -208,6 +214,9 @@ def run_demo(out: Path, scan: Path | None = None, config: Config | None = None, 
     out.mkdir(parents=True, exist_ok=True)
     inspected = inspect_stage(out, scan, cfg)
     files = {k: v for k, v in inspected.items() if k != "report"}
+    if not full and not inspected:
+        raise DataError(f"--inspect-only: no scan given and the fixture {DEFAULT_SCAN} is not available; "
+                        "pass --scan FILE.bin")
     if not full:
         return {"out": str(out), "files": {k: str(v) for k, v in files.items()}}
     train_cfg = apply_overrides(cfg, [])
