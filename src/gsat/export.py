@@ -91,11 +91,6 @@ def _fuse_conv_block(block: nn.Sequential) -> nn.Sequential:
     return nn.Sequential(fuse_conv_bn_eval(conv.eval(), bn.eval()), nn.ReLU())
 
 
-def _latent_linear(encoder: nn.Sequential) -> nn.Linear:
-    """A copy of the head's Linear(H, L) producing z."""
-    return copy.deepcopy(encoder[1])
-
-
 def sample_aligned(hidden: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
     """`upsample_aligned(hidden)` read only at cells (P, 3) [b, ix, iy]: features (P, C) of hidden (B, C, h, w).
 
@@ -155,7 +150,7 @@ class FusedGSATNet(nn.Module):
         with torch.no_grad():
             self.cell_linear.weight.copy_(lin.weight[:, :, None, None])
             self.cell_linear.bias.copy_(lin.bias)
-        self.latent_linear = _latent_linear(head.encoder)  # Linear(H, L): z (latent normalisation folded in)
+        self.latent_linear = copy.deepcopy(head.encoder[1])  # Linear(H, L): z
         self.regression = head.regression  # Linear(L, 1)
         act = head.latent_act
         self.latent_activation = isinstance(act, nn.Sequential)

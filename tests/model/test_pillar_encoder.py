@@ -83,7 +83,7 @@ def test_max_before_batch_norm_equals_batch_norm_on_every_point(train):
     counts = torch.randint(1, 9, (300,))
     x = torch.randn(int(counts.sum()), 7) * torch.tensor([0.05, 0.05, 1.0, 0.03, 0.03, 0.2, 0.1]) + 0.3
     a = enc.encode_points(x, counts)
-    b = ref.encode_points_reference(x, counts)
+    b = torch.segment_reduce(torch.relu(ref.bn(ref.linear(x))), "max", lengths=counts, unsafe=True)  # BN per point
     torch.testing.assert_close(a, b, atol=2e-5, rtol=1e-4)
     g = torch.randn_like(a)
     (a * g).sum().backward()

@@ -84,11 +84,6 @@ class PillarEncoder(nn.Module):
         bn.running_mean.mul_(1.0 - f).add_(mean.to(bn.running_mean.dtype), alpha=f)
         bn.running_var.mul_(1.0 - f).add_(unbiased.to(bn.running_var.dtype), alpha=f)
 
-    def encode_points_reference(self, real: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
-        """The straightforward max over points of ReLU(BN(W x)) (BN on every point); tests compare against it."""
-        x = torch.relu(self.bn(self.linear(real)))  # (K, C)
-        return torch.segment_reduce(x.float(), "max", lengths=counts, unsafe=True)  # (P, C)
-
     def forward_dense(self, features: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
         """Export path, eval mode only: all (P, M) slots through BN, padding zeroed before the max."""
         if self.training:

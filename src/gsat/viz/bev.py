@@ -13,6 +13,7 @@ from matplotlib.patches import Patch
 
 from gsat.bev import Grid
 from gsat.data.ontology import BEV_CLASS_COLOURS, BEV_CLASS_NAMES
+from gsat.viz.figure import save_png
 
 
 def bev_label_image(label: np.ndarray) -> np.ndarray:
@@ -47,10 +48,4 @@ def save_bev_labels(label: np.ndarray, grid: Grid, path: Path, title: str = "", 
         ax2.set_xlabel("x [m]")
         ax2.set_title("points per cell")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_png(fig, path, dpi=110)

@@ -12,6 +12,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
 from gsat.predict import collect_latents
+from gsat.viz.figure import save_png
 
 MAX_CELLS = 6000  # per class in the scatter
 
@@ -45,7 +46,4 @@ def save_latent_png(path: Path, checkpoint: Path, cache: Path, seqs: list[str], 
     ax2.set_title("distance to the centre by label")
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    return path
+    return save_png(fig, path, dpi=100)

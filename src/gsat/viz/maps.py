@@ -7,21 +7,19 @@ in the map's own frame (the levelled sensor frame for a local map, the world fra
 
 from __future__ import annotations
 
-import io
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 from matplotlib import colormaps
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import BoundaryNorm, ListedColormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
-from gsat.data.kitti import atomic_write_bytes
 from gsat.mapping import LocalMap
+from gsat.viz.figure import save_png
 
 UNKNOWN_GREY = (0.62, 0.62, 0.62)
 LAYER_LABELS = {
@@ -112,15 +110,6 @@ def _colorbar(fig, image, ax, layer: str) -> None:
         bar.ax.set_yticklabels(labels)
 
 
-def _save(fig: Figure, path: str | Path, dpi: int) -> Path:
-    FigureCanvasAgg(fig)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    path = Path(path)
-    atomic_write_bytes(path, buf.getvalue())
-    return path
-
-
 def save_map_png(path: str | Path, local_map: LocalMap, layers: Sequence[str] = ("traversability",),
                  trajectory: np.ndarray | None = None, title: str = "", sensor: bool = False,
                  dpi: int = 110) -> Path:
@@ -135,7 +124,7 @@ def save_map_png(path: str | Path, local_map: LocalMap, layers: Sequence[str] = 
         _colorbar(fig, image, ax, layer)
     if title:
         fig.suptitle(title, fontsize=11)
-    return _save(fig, path, dpi)
+    return save_png(fig, path, dpi)
 
 
 def _panel_title(name: str, local_map: LocalMap, layer: str) -> str:
@@ -170,7 +159,7 @@ def save_methods_png(path: str | Path, maps: Mapping[str, LocalMap], layer: str 
     _colorbar(fig, image, list(axes), layer)
     if title:
         fig.suptitle(title, fontsize=11)
-    return _save(fig, path, dpi)
+    return save_png(fig, path, dpi)
 
 
 CLASS_COLOURS = ("#ffffff", "#d7b377", "#a5d66f", "#3fa796", "#1e5631", "#4a4a8a", "#7b3f00", "#e377c2")
@@ -244,4 +233,4 @@ def save_methods_grid_png(path: str | Path, rows: Mapping[str, Mapping[str, Loca
     _colorbar(fig, image, methods_axes, layer)
     if title:
         fig.suptitle(title, fontsize=11)
-    return _save(fig, path, dpi)
+    return save_png(fig, path, dpi)

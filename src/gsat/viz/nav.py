@@ -12,6 +12,7 @@ import numpy as np
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
+from gsat.viz.figure import save_png
 from gsat.viz.sim import class_image, hillshade
 
 COLOURS = {"dem-trav": "#ff7f0e", "lesta": "#1f77b4", "gsat": "#d62728", "truth": "#2ca02c"}
@@ -33,8 +34,6 @@ def world_image(world, model) -> np.ndarray:
 def draw_navigation(world, model, trials, results: dict, path: str | Path, title: str = "", dpi: int = 110,
                     margin: float = 4.0) -> Path:
     """PNG with one panel per trial: route, local goals, start/goal and each method's path and collisions."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     g = world.grid
     extent = (g.x_min, g.x_max, g.y_min, g.y_max)
     img = world_image(world, model).transpose(1, 0, 2)
@@ -90,6 +89,4 @@ def draw_navigation(world, model, trials, results: dict, path: str | Path, title
     if title:
         fig.suptitle(title, y=0.995, fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, top - 0.01))
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi=dpi)

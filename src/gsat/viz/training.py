@@ -11,6 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from gsat.viz.figure import save_png
+
 
 def read_jsonl(path: Path) -> list[dict]:
     """Records of a JSON-lines file."""
@@ -57,11 +59,7 @@ def plot_training_curves(metrics: Path | list[dict], path: Path, title: str = ""
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi=110)
 
 
 def plot_ablation(rows: list[dict], path: Path, title: str = "") -> Path:
@@ -84,8 +82,4 @@ def plot_ablation(rows: list[dict], path: Path, title: str = "") -> Path:
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi=110)
