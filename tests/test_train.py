@@ -69,7 +69,7 @@ def _objective(net, loader, sphere, cfg) -> float:
 def test_one_epoch_lowers_the_loss(cache, tmp_path):
     cfg = tiny_cfg()
     train(cache, ["00"], ["00"], tmp_path / "run", cfg, device="cpu", epochs=1, progress=False)
-    net, sphere = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))  # + epoch 0's sphere
+    net, sphere = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))  # + its sphere
     grid = model_grid(cfg)
     plain = SampleDataset(cache, ["00"], sample_params(cfg, grid, train=False, labels=False))
     loader = make_loader(plain, range(12), 4, 0, torch.device("cpu"))
@@ -81,6 +81,7 @@ def test_one_epoch_lowers_the_loss(cache, tmp_path):
 
 def test_run_directory_and_checkpoint_contents(cache, tmp_path):
     cfg = tiny_cfg()
+    cfg.hypersphere.center_every = 2
     run = tmp_path / "run"
     summary = train(cache, ["00"], ["01"], run, cfg, device="cpu", epochs=2, seed=7, progress=False)
     assert summary["completed"] == 2 and torch.get_num_threads() >= 1
@@ -91,7 +92,8 @@ def test_run_directory_and_checkpoint_contents(cache, tmp_path):
     for key in ("train_loss", "train_anom", "train_recon", "train_reg", "radius", "train_frac_normal",
                 "train_frac_anomalous", "val_loss", "val_precision", "val_recall", "val_f1", "val_auroc", "val_cells"):
         assert all(np.isfinite(r[key]) for r in rows), key
-    assert rows[0]["center_updated"] and not rows[1]["center_updated"]
+    # the sphere is re-estimated after each epoch, for the next: the centre after epoch 1 (k = 2), not after 0
+    assert not rows[0]["center_updated"] and rows[1]["center_updated"]
     ckpt = load_checkpoint(run / "last.pt")
     for key in ("model", "optimizer", "scheduler", "epoch", "hypersphere", "center", "radius", "rng", "config",
                 "version", "grid"):
@@ -194,7 +196,7 @@ def test_two_process_ddp_on_gloo_matches_the_single_process_hypersphere(cache, t
     # (BN calibration off: its running averages depend on how the samples are split into batches)
     cfg = tiny_cfg()
     cfg.hypersphere.calibrate_bn = False
-    train(cache, ["00"], ["01"], tmp_path / "single", cfg, device="cpu", epochs=1, progress=False)
-    a, b = load_checkpoint(run / "last.pt"), load_checkpoint(tmp_path / "single" / "last.pt")
-    np.testing.assert_allclose(a["center"].numpy(), b["center"].numpy(), rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(a["radius"], b["radius"], rtol=1e-5)
+    single = train(cache, ["00"], ["01"], tmp_path / "single", cfg, device="cpu", epochs=1, progress=False)
+    a, b = summary["initial_sphere"], single["initial_sphere"]
+    np.testing.assert_allclose(a["center"], b["center"], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(a["radius_raw"], b["radius_raw"], rtol=1e-5)

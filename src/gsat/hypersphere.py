@@ -1,7 +1,9 @@
 """Positive hypersphere (paper Sec. III-C): centre every k epochs, radius EMA every epoch, unlabeled split.
 
-Protocol per epoch e (the training loop drives it; both passes run on the NON-augmented training set,
-model in eval mode, no grad):
+Protocol for epoch e (the training loop drives it; both passes run on the NON-augmented training set,
+model in eval mode, no grad). It runs on the weights epoch e starts from, i.e. at the end of epoch e - 1
+(once before epoch 0), so that the validation and checkpoint of epoch e - 1 carry the centre and radius
+of the weights they hold:
     if sphere.center_due(e):
         stats = SphereStats(L); for each batch: stats.add(z[positive]); stats.all_reduce()
         sphere.update_center(stats.mean_latent(), e)

@@ -246,8 +246,9 @@ def make_checkpoint(net: GSATNet, optimizer, scaler, sphere: Hypersphere, epoch:
         "scaler": scaler.state_dict() if scaler.is_enabled() else None,
         "epoch": int(epoch),  # 0-based index of the last completed epoch
         "hypersphere": sphere.state_dict(),
-        "center": None if sphere.center is None else sphere.center.clone(),  # (L,) as used by this epoch
+        "center": None if sphere.center is None else sphere.center.clone(),  # (L,) of these weights
         "radius": sphere.radius,
+        "sphere_after_epoch": True,  # centre and radius estimated after this epoch (for the next one)
         "rng": {"torch": torch.get_rng_state(), "numpy": numpy_rng_state(),
                 "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
         "config": config_to_dict(cfg),
@@ -541,17 +542,31 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
 
     metrics: dict = {}
     completed = start
-    for epoch in range(start, tc.epochs):
-        t0 = time.perf_counter()
-        # 1. hypersphere: centre every k epochs, radius every epoch, on the non-augmented training set
-        if epoch == 0 and cfg.hypersphere.calibrate_bn:
-            calibrate_batch_norm(net, plain_loader, lp.include_empty, dev, info)
+    def sphere_update(epoch: int) -> tuple[bool, float]:
+        """Centre (when due for `epoch`) and radius from the current weights, then the unit-radius rescale."""
         center_updated = hypersphere_pass(net, plain_loader, sphere, epoch, lp.include_empty, dev, info)
-        radius_raw = float(sphere.radius)  # in the latent's units before this epoch's rescale
+        radius_raw = float(sphere.radius)  # in the latent's units before the rescale
         if cfg.hypersphere.unit_radius:
             rescale_latent(net.head, sphere, optimizer)  # identical on every rank (all-reduced statistics)
+        return center_updated, radius_raw
+
+    # The hypersphere used to train epoch e is estimated from the weights that epoch e starts from, i.e. at
+    # the end of epoch e - 1: validation and the checkpoint of epoch e - 1 then use a centre and radius
+    # that describe the weights they hold (estimated before the epoch, r lagged the latent by a whole
+    # epoch of training and the validation F1 swung between 0.93 and 0.03 at an AUROC of ~0.9).
+    initial_sphere = None  # the hypersphere estimated before the first epoch of this call
+    if start == 0 or not (ckpt or {}).get("sphere_after_epoch", False):
+        t0 = time.perf_counter()
+        if start == 0 and cfg.hypersphere.calibrate_bn:
+            calibrate_batch_norm(net, plain_loader, lp.include_empty, dev, info)
+        _, radius_raw = sphere_update(start)
+        initial_sphere = {"epoch": start, "center": sphere.center.tolist(), "radius": float(sphere.radius),
+                          "radius_raw": radius_raw}
+        log.info("hypersphere before epoch %d: r %.4f (raw), centre norm %.3f (%.1f s)", start + 1,
+                 radius_raw, float(sphere.center.norm()), time.perf_counter() - t0)
+    for epoch in range(start, tc.epochs):
         t1 = time.perf_counter()
-        # 2. one epoch of joint training on augmented samples
+        # 1. one epoch of joint training on augmented samples, with the current centre and radius
         torch.manual_seed(epoch_seed(tc.seed, epoch, info.rank))  # dropout stream of this epoch and rank
         sampler.set_epoch(epoch)
         sums = train_epoch(model, train_loader, optimizer, scaler, sphere, lp, dev, amp,
@@ -559,7 +574,10 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         keys = list(sums)
         sums = dict(zip(keys, all_sum([float(sums[k]) for k in keys], info, dev), strict=True))
         t2 = time.perf_counter()
-        # 3. validation (rank 0) and the epoch record
+        # 2. hypersphere on the non-augmented training set: centre every k epochs, radius every epoch
+        center_updated, radius_raw = sphere_update(epoch + 1)
+        t3 = time.perf_counter()
+        # 3. validation (rank 0) with the hypersphere of these weights, and the epoch record
         metrics = {"epoch": epoch, "radius": float(sphere.radius), "radius_raw": radius_raw,
                    "center_updated": center_updated,
                    "center_norm": float(sphere.center.norm()), "lr": optimizer.param_groups[0]["lr"]}
@@ -570,8 +588,8 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         if info.main:
             if val_loader is not None:
                 metrics.update(validate(net, val_loader, sphere, lp, dev, window))
-            t3 = time.perf_counter()
-            metrics.update({"time_sphere_s": t1 - t0, "time_train_s": t2 - t1, "time_val_s": t3 - t2,
+            t4 = time.perf_counter()
+            metrics.update({"time_sphere_s": t3 - t2, "time_train_s": t2 - t1, "time_val_s": t4 - t3,
                             "train_samples_per_s": sums["samples"] / max(t2 - t1, 1e-9)})
             # 4. files: metrics line, last.pt every epoch, best.pt when the selection metric improved
             with open(run / METRICS_FILE, "a") as fh:
@@ -597,7 +615,7 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         completed = epoch + 1
 
     summary = {"run": str(run), "epochs": tc.epochs, "completed": completed, "best": best, "last": metrics,
-               "world_size": info.world, "device": str(dev)}
+               "world_size": info.world, "device": str(dev), "initial_sphere": initial_sphere}
     if info.main:
         atomic_write_text(run / "summary.json", json.dumps(json_ready(summary), indent=2, default=float) + "\n")
     return summary

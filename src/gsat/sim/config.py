@@ -254,7 +254,21 @@ PRESET_VALUES: dict[str, dict[str, dict[str, Any]]] = {
             "puddle_patches": 5,
             "side_trails": 1,
         },
-        "objects": {"buildings": 0, "poles": 4, "fences": 2, "barriers": 4, "vehicles": 2},
+        # Denser than the defaults so that the 12 m x 12 m evaluation window holds RELLIS-3D's share of
+        # obstacle cells: 81 % of the labelled cells normal on route 02 of world 7 (the fixture scan of
+        # RELLIS-3D: 84 %); with the defaults it was 92 %, where "everything traversable" scores F1 0.96.
+        "objects": {
+            "trees": 150,
+            "high_bushes": 120,
+            "rocks": 80,
+            "low_bush_patches": 12,
+            "near_trail_share": 0.8,
+            "buildings": 0,
+            "poles": 4,
+            "fences": 2,
+            "barriers": 4,
+            "vehicles": 2,
+        },
     },
     # DITER++-like park: concrete paths and an asphalt road, mown lawns, trees, lamp poles,
     # fences, buildings, benches-like barriers, few rocks.
