@@ -3,7 +3,7 @@
 Simulates `--frames` scans per route for each platform (world seed 7, route seeds 100-102), trains GSAT
 with the default configuration for `--epochs` (best.pt by validation F1 on the third route, as the paper
 selects its model on the evaluation set), then scores best.pt against the semantic labels and the
-platform's ground truth, and DEM-Trav (platform preset) on the same cells. Not a timed test: it takes
+platform's ground truth, and DEM-Trav (platform preset) against both on the same cells. Not a timed test: it takes
 minutes (about 2 min per platform at 600 frames and 10 epochs on 2 CPU cores, simulation excluded).
 
     python benchmarks/bench_quality.py --out /tmp/quality --json quality.json
@@ -43,9 +43,10 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
     for gt in ("semantic", "platform"):
         r = evaluate(run / "best.pt", data, ["02"], gt=gt, cache=run / "cache", progress=False, overrides=overrides)
         res.update({f"gsat_{gt}_{k}": r[k] for k in KEYS})
-    r = evaluate_method("dem-trav", data, ["02"], cfg, gt="semantic", cache=run / "cache", preset=platform,
-                        progress=False)
-    res.update({f"dem-trav_semantic_{k}": r[k] for k in KEYS if k in r})
+    for gt in ("semantic", "platform"):
+        r = evaluate_method("dem-trav", data, ["02"], cfg, gt=gt, cache=run / "cache", preset=platform,
+                            progress=False)
+        res.update({f"dem-trav_{gt}_{k}": r[k] for k in KEYS if k in r})
     return res
 
 

@@ -104,12 +104,18 @@ def test_operator_never_drives_into_obstacles(platform):
 
 
 def test_legged_operator_leaves_the_trail_for_low_bushes():
-    cfg = sim_config("hill", ["world.size=60", "drive.excursion_share=0.8"], "legged")
+    cfg = sim_config("hill", ["world.size=60", "drive.excursion_share=0.8", "objects.low_bush_patches=40"], "legged")
     world = build_world("hill", 2, cfg)
     run = drive(world, "legged", cfg, 600, route_seed=4)
     ix, iy = nearest_cell(world.grid, run.base[:, :2])
     assert run.route.excursions > 0
     assert (~world.terrain.on_trail[ix, iy]).mean() > 0.05
+    # ... and walks through low bushes (low_bush_share), not only the grass that covers most of the world
+    from gsat.sim.platform import LOW_BUSH_VEG
+
+    gi, gj = nearest_cell(world.grid, run.route.goals)
+    assert (world.rasters["veg_kind"][gi, gj] == LOW_BUSH_VEG).any()
+    assert (world.rasters["veg_kind"][ix, iy] == LOW_BUSH_VEG).sum() >= 10  # frames with the base in a bush
 
 
 def test_wheeled_operator_crosses_open_grass_it_can_drive():

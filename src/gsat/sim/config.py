@@ -222,6 +222,7 @@ class DriveConfig:
     side_offset: float = 0.3  # preferred lateral offset, share of the half width of the trail
     side_keep: float = 0.85  # probability that a goal lies on the preferred side
     excursion_share: float = 0.5  # legged: share of goals in low bushes / rough patches / grass off trail
+    low_bush_share: float = 0.5  # legged: share of those excursions aimed at a low bush when one is in reach
     grass_share: float = 0.35  # wheeled: share of goals on open grass beside the trail (RELLIS-like driving)
     plan_resolution: float = 0.4  # [m] planning grid
     drift: float = 0.0  # SLAM drift: translation random walk [m per sqrt(m) travelled]
@@ -419,6 +420,9 @@ def validate(cfg: SimConfig) -> None:
         raise ConfigError("drive: need 0 < speed_min <= speed_mean <= speed_max")
     if d.substeps < 1:
         raise ConfigError("drive.substeps: must be at least 1")
+    for name in ("excursion_share", "low_bush_share", "grass_share"):
+        if not 0.0 <= getattr(d, name) <= 1.0:
+            raise ConfigError(f"drive.{name}: must lie in [0, 1], got {getattr(d, name)}")
     if cfg.lidar.porous_rounds < 1:
         raise ConfigError("lidar.porous_rounds: must be at least 1")
     if not 0 < cfg.lidar.range_min < cfg.lidar.range_max:

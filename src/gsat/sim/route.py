@@ -142,20 +142,26 @@ def smooth_path(points: np.ndarray, planner: Planner, radius: float, window: flo
 
 
 def excursion_goal(world, planner: Planner, anchor: np.ndarray, rng: np.random.Generator,
-                   legged: bool = True) -> np.ndarray | None:
+                   legged: bool = True, low_bush_share: float = 0.5) -> np.ndarray | None:
     """A reachable off-trail cell 2-10 m from `anchor`, or None: low bushes, rough ground or grass (legged),
-    open grass the platform drives on well (wheeled)."""
+    open grass the platform drives on well (wheeled).
+
+    Legged: with probability `low_bush_share` the goal lies in a low bush when one is in reach (low
+    bushes are ~2 % of the off-trail cells: drawn uniformly, the goals were almost always grass and the
+    recorded legged data held no low-bush positives at all).
+    """
     g = world.grid
     r = world.rasters
     X, Y = cell_centres(g)
     d = np.hypot(X - anchor[0], Y - anchor[1])
     grass = (r["veg_kind"] == GRASS_VEG) & ~world.terrain.on_trail
+    reach = planner.allowed & (planner.clearance >= 0.8) & (d > 2.0) & (d < 10.0)
     if legged:
-        kind = (r["veg_kind"] == LOW_BUSH_VEG) | (world.factors.rho > 0.02) | grass
+        bush = np.flatnonzero(reach & (r["veg_kind"] == LOW_BUSH_VEG))
+        other = np.flatnonzero(reach & ((world.factors.rho > 0.02) | grass))
+        flat = bush if len(bush) and (rng.random() < low_bush_share or len(other) == 0) else other
     else:
-        kind = grass & (r["gt_wheeled"] >= 0.9)
-    cand = planner.allowed & (planner.clearance >= 0.8) & (d > 2.0) & (d < 10.0) & kind
-    flat = np.flatnonzero(cand)
+        flat = np.flatnonzero(reach & grass & (r["gt_wheeled"] >= 0.9))
     if len(flat) == 0:
         return None
     c = int(rng.choice(flat))
@@ -191,7 +197,8 @@ def plan_route(world, model: PlatformModel, cfg: DriveConfig, rng: np.random.Gen
         goal = None
         share = cfg.excursion_share if model.name == "legged" else cfg.grass_share
         if rng.random() < share:
-            goal = excursion_goal(world, planner, loop.points[k], rng, legged=model.name == "legged")
+            goal = excursion_goal(world, planner, loop.points[k], rng, legged=model.name == "legged",
+                                  low_bush_share=cfg.low_bush_share)
         off_trail = goal is not None
         goal = trail_goal(k) if goal is None else goal
         path = shortest_path(planner, pos, goal, factor)
