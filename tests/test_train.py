@@ -160,6 +160,29 @@ def test_device_errors_are_clear():
             resolve_device("cuda:0")
 
 
+def test_eval_split_uses_the_eval_mode_latents_of_the_training_forward(cache, tmp_path):
+    from gsat.train import eval_mode_distance
+
+    cfg = tiny_cfg()
+    train(cache, ["00"], [], tmp_path / "run", cfg, device="cpu", epochs=1, progress=False)
+    net, sphere = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))
+    grid = model_grid(cfg)
+    batch = next(iter(make_loader(SampleDataset(cache, ["00"], sample_params(cfg, grid, train=False, labels=False)),
+                                  range(8), 8, 0, torch.device("cpu"))))
+    net.train()
+    lp = loss_params(cfg.loss)
+    torch.manual_seed(0)
+    out, lb = forward_loss(net, batch, sphere, lp, eval_split=True)
+    assert net.head.training and all(m.training for m in net.head.modules())  # mode restored
+    unlabeled = (cell_values(batch.supervision, out.cells) < 0) & out.occupied
+    d_eval = eval_mode_distance(net.head, out.q, sphere.center)
+    d_train = sphere.distance(out.latent.detach())
+    assert lb.n_normal == int((unlabeled & (d_eval <= sphere.radius)).sum())
+    assert lb.n_normal != int((unlabeled & (d_train <= sphere.radius)).sum())  # BN batch statistics, dropout
+    lb.total.backward()  # the losses still act on the training-mode latents
+    assert net.head.encoder[0][0].weight.grad is not None
+
+
 def test_resume_without_checkpoint_starts_afresh_and_bad_checkpoints_are_named(cache, tmp_path):
     run = tmp_path / "fresh"
     summary = train(cache, ["00"], [], run, tiny_cfg(), device="cpu", epochs=1, resume=True, progress=False)

@@ -86,6 +86,10 @@ class HypersphereConfig:
     radius_momentum: float = 0.5  # epsilon
     calibrate_bn: bool = True  # BN running statistics from one pass over the data before the epoch-0 centre
     unit_radius: bool = True  # after each radius update, rescale the latent so that r = 1 (function-preserving)
+    # split the unlabeled cells (eq. 9) in training by the eval-mode head's latents, in which o and r were
+    # estimated (training-mode latents lie several r further out: BN batch statistics, dropout); off until
+    # Tables I and II are measured with it (see README)
+    eval_split: bool = False
 
 
 @dataclass

@@ -165,16 +165,19 @@ def gsat_loss(
     center: torch.Tensor,
     radius: float | None,
     params: LossParams,
+    split_distance: torch.Tensor | None = None,
 ) -> LossBreakdown:
     """Eq. 13: lambda_anom * L_anom + lambda_recon * L_recon + lambda_reg * L_reg over the cells (N,).
 
     latent (N, L), tau_pred (N,), recon (N, D), q (N, D), target = G at the cells (N,), occupied (N,),
-    center (L,), radius (None allowed for modes `none` and `all_unlabeled`).
+    center (L,), radius (None allowed for modes `none` and `all_unlabeled`); split_distance (N,): the
+    distances that split the unlabeled cells (eq. 9), default ||latent - center||.
     """
     # float32 throughout: under AMP the head emits fp16, where (d^2 + zeta)^-1 can overflow.
     latent, tau_pred, recon, q = latent.float(), tau_pred.float(), recon.float(), q.float()
     sq = (latent - center.to(device=latent.device, dtype=torch.float32)).pow(2).sum(dim=1)  # (N,)
-    sets = cell_sets(target, occupied, sq.detach().sqrt(), radius, params.mode, params.include_empty)
+    dist = sq.detach().sqrt() if split_distance is None else split_distance.detach().float()
+    sets = cell_sets(target, occupied, dist, radius, params.mode, params.include_empty)
     anom = anomaly_loss(sq, sets, params.zeta)
     rec = reconstruction_loss(recon, q, sets.positive, params.recon_standardize)
     reg = regression_loss(tau_pred, target, sets)

@@ -54,7 +54,7 @@ from gsat.data.frame import DataError
 from gsat.data.kitti import atomic_write_text
 from gsat.data.ontology import load_ontology
 from gsat.evaluate import add_semantic, dense, eval_window, json_ready, latent_distance_to, result_with_rates
-from gsat.hypersphere import Hypersphere, SphereStats, hypersphere_params, rescale_latent
+from gsat.hypersphere import Hypersphere, SphereStats, hypersphere_params, latent_distance, rescale_latent
 from gsat.losses import LossParams, gsat_loss, loss_params
 from gsat.metrics import BinaryAccumulator
 from gsat.model import GSATNet, build_model
@@ -295,11 +295,30 @@ def make_loader(dataset: SampleDataset, sampler, batch_size: int, workers: int, 
     )
 
 
-def forward_loss(net, batch: Batch, sphere: Hypersphere, lp: LossParams):
-    """One forward pass and the joint loss: collate -> net -> G at the head's cells -> gsat_loss."""
+def eval_mode_distance(head, q: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
+    """Distances (N,) to the centre of the latents the head gives q (N, D) in eval mode (no grad, mode restored)."""
+    was_training = head.training
+    with torch.no_grad():
+        head.eval()
+        z = head(q.detach())[0]  # (N, L) BN running statistics, no dropout
+        head.train(was_training)
+    return latent_distance(z.float(), center)
+
+
+def forward_loss(net, batch: Batch, sphere: Hypersphere, lp: LossParams, eval_split: bool = False):
+    """One forward pass and the joint loss: collate -> net -> G at the head's cells -> gsat_loss.
+
+    `eval_split`: split the unlabeled cells (eq. 9) by the eval-mode head's latents of the same q, the
+    latents the centre and radius were estimated from, rather than by the training-mode ones.
+    """
     out = net(batch.features, batch.coords, batch.counts, batch.batch_size, lp.include_empty)
     target = cell_values(batch.supervision, out.cells)  # (N,) G at the cells, -1 = unlabeled
-    return out, gsat_loss(out.latent, out.tau, out.recon, out.q, target, out.occupied, sphere.center, sphere.radius, lp)
+    split = None
+    if eval_split and sphere.ready and out.latent.requires_grad:
+        head = net.module.head if hasattr(net, "module") else net.head
+        split = eval_mode_distance(head, out.q, sphere.center)
+    return out, gsat_loss(out.latent, out.tau, out.recon, out.q, target, out.occupied, sphere.center, sphere.radius, lp,
+                          split_distance=split)
 
 
 @torch.no_grad()
@@ -361,7 +380,7 @@ def hypersphere_pass(net: GSATNet, loader: DataLoader, sphere: Hypersphere, epoc
 
 
 def train_epoch(net, loader: DataLoader, optimizer, scaler, sphere: Hypersphere, lp: LossParams, device, amp: bool,
-                bar_desc: str, progress: bool) -> dict:
+                bar_desc: str, progress: bool, eval_split: bool = False) -> dict:
     """One pass over the augmented training set; mean loss terms (per batch) and set sizes (summed)."""
     from tqdm import tqdm
 
@@ -372,7 +391,7 @@ def train_epoch(net, loader: DataLoader, optimizer, scaler, sphere: Hypersphere,
     for batch in bar:
         batch = batch.to(device, non_blocking=True)
         with torch.autocast(device.type, dtype=torch.float16, enabled=amp):
-            _, lb = forward_loss(net, batch, sphere, lp)
+            _, lb = forward_loss(net, batch, sphere, lp, eval_split)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(lb.total).backward()
         scaler.step(optimizer)
@@ -570,7 +589,7 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         torch.manual_seed(epoch_seed(tc.seed, epoch, info.rank))  # dropout stream of this epoch and rank
         sampler.set_epoch(epoch)
         sums = train_epoch(model, train_loader, optimizer, scaler, sphere, lp, dev, amp,
-                           f"epoch {epoch + 1}/{tc.epochs}", progress and info.main)
+                           f"epoch {epoch + 1}/{tc.epochs}", progress and info.main, cfg.hypersphere.eval_split)
         keys = list(sums)
         sums = dict(zip(keys, all_sum([float(sums[k]) for k in keys], info, dev), strict=True))
         t2 = time.perf_counter()
