@@ -297,11 +297,12 @@ def make_loader(dataset: SampleDataset, sampler, batch_size: int, workers: int, 
 
 def eval_mode_distance(head, q: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
     """Distances (N,) to the centre of the latents the head gives q (N, D) in eval mode (no grad, mode restored)."""
-    was_training = head.training
+    encoder = head.encoder  # q -> z only: the branches are not needed for the split
+    was_training = encoder.training
     with torch.no_grad():
-        head.eval()
-        z = head(q.detach())[0]  # (N, L) BN running statistics, no dropout
-        head.train(was_training)
+        encoder.eval()
+        z = encoder(q.detach())  # (N, L) BN running statistics, no dropout
+        encoder.train(was_training)
     return latent_distance(z.float(), center)
 
 
@@ -314,8 +315,8 @@ def forward_loss(net, batch: Batch, sphere: Hypersphere, lp: LossParams, eval_sp
     out = net(batch.features, batch.coords, batch.counts, batch.batch_size, lp.include_empty)
     target = cell_values(batch.supervision, out.cells)  # (N,) G at the cells, -1 = unlabeled
     split = None
-    if eval_split and sphere.ready and out.latent.requires_grad:
-        head = net.module.head if hasattr(net, "module") else net.head
+    if eval_split and net.training and sphere.ready:
+        head = net.module.head if isinstance(net, torch.nn.parallel.DistributedDataParallel) else net.head
         split = eval_mode_distance(head, out.q, sphere.center)
     return out, gsat_loss(out.latent, out.tau, out.recon, out.q, target, out.occupied, sphere.center, sphere.radius, lp,
                           split_distance=split)
