@@ -223,3 +223,60 @@ def test_window_moments_match_brute_force(radius):
         np.testing.assert_allclose(got[[3, 4, 5]], scatter[[0, 0, 1], [1, 2, 2]], atol=1e-12)
         assert mom.flat[m] == (np.ptp(p[:, 2]) == 0)
         assert mom.collinear[m] == (np.linalg.matrix_rank(p[:, :2] - p[:, :2].mean(0)) < 2)
+
+
+@pytest.mark.parametrize("legacy", [False, True])
+def test_flat_windows_stay_exact_far_from_zero(legacy):
+    # constant elevation far from 0 with holes: centre-relative float64 sums give exact zeros (no cancellation)
+    elevation = np.full((20, 17), 1234.567, dtype=np.float32)
+    elevation[3, 4] = elevation[10, :5] = elevation[15, 12] = np.nan
+    z = elevation.astype(np.float64)
+    cells = np.flatnonzero(np.isfinite(z))
+    for radius in (0.15, 0.25, 0.45):  # 5, 9 and 29 cells (the last without the pattern table)
+        mom = window_moments(z, disk_offsets(radius, RES), RES, cells)
+        np.testing.assert_array_equal(mom.scatter[[2, 4, 5]], 0.0)
+        assert mom.flat.all()
+    params = dataclasses.replace(dem_trav_preset("wheeled"), legacy_normals=legacy)
+    layers = dem_trav_layers(elevation, RES, params, with_normals=True)
+    known = np.isfinite(elevation)
+    for name in (SLOPE, ROUGHNESS, TRAVERSABILITY):
+        np.testing.assert_array_equal(layers[name][known], 1.0, err_msg=name)
+        assert np.isnan(layers[name][~known]).all(), name
+    np.testing.assert_array_equal(layers["surface_normal_z"][known], 1.0)
+
+
+def test_layers_do_not_share_reused_work_buffers():
+    rng = np.random.default_rng(4)
+    params = dem_trav_preset("husky")
+    first = (0.2 * rng.standard_normal((30, 25))).astype(np.float32)
+    layers = dem_trav_layers(first, RES, params, with_normals=True)
+    kept = {name: layer.copy() for name, layer in layers.items()}
+    other = (0.5 * rng.standard_normal((30, 25))).astype(np.float32)
+    other[rng.random(other.shape) < 0.4] = np.nan
+    for z in (other, other[:20], first[::-1].copy()):  # same and other shapes, partial and full grids
+        dem_trav_layers(z, RES, params, with_normals=True)
+        step_layer(z, RES, 0.3, 0.2, 0.2, 4)
+    for name, layer in layers.items():
+        np.testing.assert_array_equal(layer, kept[name], err_msg=name)
+    again = dem_trav_layers(first, RES, params, with_normals=True)
+    for name, layer in again.items():
+        np.testing.assert_array_equal(layer, kept[name], err_msg=name)
+
+
+def test_full_grid_path_matches_selected_cells():
+    from gsat.baselines.windows import scratch, window_moments_into
+
+    rng = np.random.default_rng(6)
+    z = rng.normal(0.0, 0.1, (11, 9)) + 40.0
+    offsets = disk_offsets(0.25, RES)
+    ref = window_moments(z, offsets, RES, np.arange(z.size))
+    with scratch() as buf:
+        every = window_moments_into(z, offsets, RES, None, buf)  # the fully observed grid's path
+        for field in ("count", "scatter", "collinear", "flat"):
+            np.testing.assert_array_equal(getattr(every, field), getattr(ref, field), err_msg=field)
+    # a grid with one hole takes the selected-cells path: windows away from the hole give the same layers
+    holes = z.astype(np.float32)
+    holes[0, 0] = np.nan
+    full, part = dem_trav_layers(z.astype(np.float32), RES), dem_trav_layers(holes, RES)
+    for name in LAYERS:
+        np.testing.assert_array_equal(full[name][3:, 3:], part[name][3:, 3:], err_msg=name)

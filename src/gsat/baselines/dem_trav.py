@@ -16,9 +16,12 @@ within a radius [m] of the cell's centre (grid_map's CircleIterator, inclusive) 
 4. roughness rho = sqrt(sum((n . p_i - n . mu)^2) / (N - 1)) over its window (N = 1 gives NaN -> 0).
 5. traversability = (t_slope + t_step + t_rough) / 3 (NaN where any is NaN).
 
-Layers are float32 (nx, ny) indexed [ix, iy], as grid_map stores float layers; all windows are built
-from shifted-array stacks (a loop over the K offsets of a disk, never over cells) and every covariance
-is decomposed at once by a closed-form batched 3x3 eigensolver.
+Layers are float32 (nx, ny) indexed [ix, iy], as grid_map stores float layers. Every window is a loop
+over the K offsets of a disk (never over cells) of contiguous shifted slices of a flat padded grid
+(`windows.FlatPadding`); the PCA sums are float64 and relative to the window's centre elevation, so
+flat windows give exact zeros; the window moments are computed once for normals and roughness (same
+radius), and every covariance is decomposed at once by a closed-form batched 3x3 eigensolver. Work
+arrays come from a reused per-thread pool (`windows.scratch`): no returned array is one of them.
 
 Parameters: `DemTravParams()` is ETH's published chain (the golden fixture's, 0.03 m cells);
 `PLATFORM_PRESETS` holds the GSAT paper's thresholds (step, roughness, slope) for the legged, wheeled
@@ -39,7 +42,16 @@ from typing import Any
 import numpy as np
 
 from gsat.baselines.elevation import elevation_grid
-from gsat.baselines.windows import disk_offsets, sym3_smallest_eig, window_moments, window_stack
+from gsat.baselines.windows import (
+    FlatPadding,
+    Scratch,
+    WindowMoments,
+    disk_offsets,
+    scratch,
+    sym3_smallest_eig_into,
+    window_moments_into,
+    window_reduce_padded,
+)
 from gsat.bev import Grid
 
 log = logging.getLogger(__name__)
@@ -130,25 +142,43 @@ def surface_normals(elevation: np.ndarray, resolution: float, radius: float, leg
     cells = np.flatnonzero(np.isfinite(z))
     out = np.full((z.size, 3), np.nan, dtype=np.float32)
     if len(cells):
-        out[cells] = _normals_of_cells(z, cells, resolution, radius, legacy)[0].T
+        with scratch() as buf:
+            mom = window_moments_into(z, disk_offsets(radius, resolution), resolution, cells, buf)
+            out[cells] = _normals_into(mom, legacy, buf).T
     return out.reshape(*z.shape, 3)
 
 
-def _normals_of_cells(z: np.ndarray, cells: np.ndarray, resolution: float, radius: float, legacy: bool):
-    """Normals (3, M) float32 of the given valid cells and their window moments."""
-    mom = window_moments(z, disk_offsets(radius, resolution), resolution, cells)
+def _normals_into(mom: WindowMoments, legacy: bool, buf: Scratch) -> np.ndarray:
+    """Normals (3, M) float32 (in `buf`) of the cells of the window moments: PCA, fallback rule, oriented +z."""
     n = mom.count
-    cov = mom.scatter / np.maximum(n, 1.0)  # (6, M) population covariance
-    lam, vec = sym3_smallest_eig(cov, refine=legacy)
+    m = len(n)
+    cov = np.divide(mom.scatter, np.maximum(n, 1.0, out=buf((m,))), out=buf((6, m)))  # population covariance
+    lam, vec = buf((3, m)), buf((3, m))
+    # windows that fall back whatever their eigenvector: exactly flat or collinear (legacy), < 3 cells (modern)
+    fallback = buf((m,), bool)
+    if legacy:
+        np.logical_or(mom.flat, mom.collinear, out=fallback)
+    else:
+        np.less(n, 3.0, out=fallback)
+    sym3_smallest_eig_into(cov, legacy, lam, vec, buf, skip=fallback)
     if legacy:
         # rank(C) < 3: exact tests for flat / collinear windows, a relative threshold otherwise
-        scale = np.maximum(np.abs(cov[:3]).max(axis=0), np.abs(cov[3:]).max(axis=0))
-        fallback = mom.flat | mom.collinear | (lam[0] <= LEGACY_RANK_TOLERANCE * scale)
+        absc = np.abs(cov, out=cov)
+        scale = np.maximum(absc[:3].max(axis=0), absc[3:].max(axis=0))
+        fallback |= lam[0] <= LEGACY_RANK_TOLERANCE * scale
     else:
-        fallback = (n < 3) | (lam[1] <= MODERN_MIN_EIGENVALUE)
-    vec = np.where(fallback, np.array([0.0, 0.0, 1.0])[:, None], vec)
-    vec = np.where(vec[2] < 0.0, -vec, vec)
-    return vec.astype(np.float32), mom
+        fallback |= np.less_equal(lam[1], MODERN_MIN_EIGENVALUE, out=buf((m,), bool))
+    idx = np.flatnonzero(fallback)
+    if len(idx):
+        vec[:2, idx] = 0.0
+        vec[2, idx] = 1.0
+    # orient +z: the sign (1 or -1, from z < 0) times the vector is exactly np.where(z < 0, -vec, vec)
+    sign = np.multiply(np.less(vec[2], 0.0, out=buf((m,), bool)), -2.0, out=lam[0])
+    sign += 1.0
+    vec *= sign
+    out = buf((3, m), np.float32)
+    np.copyto(out, vec, casting="same_kind")
+    return out
 
 
 def slope_traversability(normal_z: np.ndarray, critical: float) -> np.ndarray:
@@ -159,12 +189,36 @@ def slope_traversability(normal_z: np.ndarray, critical: float) -> np.ndarray:
     return np.where(np.isfinite(nz), out, np.nan).astype(np.float32)
 
 
+def _slope_traversability_into(normal_z: np.ndarray, critical: float, out: np.ndarray, buf: Scratch) -> None:
+    """`slope_traversability` of finite normal z components (M,) written into out (M,) float32."""
+    slope = buf(normal_z.shape)
+    np.copyto(slope, normal_z)
+    np.clip(slope, -1.0, 1.0, out=slope)
+    np.arccos(slope, out=slope)  # [rad]
+    _traversability_into(slope, critical, out, buf, keep_nan=False)
+
+
 def step_heights(elevation: np.ndarray, resolution: float, radius: float) -> np.ndarray:
     """First step pass: max - min elevation [m] (nx, ny) float32 over the disk of each valid cell; NaN elsewhere."""
     z = np.asarray(elevation, dtype=np.float32)
-    stack = window_stack(z, disk_offsets(radius, resolution))  # (K, nx, ny), NaN outside
-    h = np.fmax.reduce(stack, axis=0).astype(np.float64) - np.fmin.reduce(stack, axis=0)
-    return np.where(np.isfinite(z), h, np.nan).astype(np.float32)
+    with scratch() as buf:
+        return np.array(_step_heights_into(z, disk_offsets(radius, resolution), buf))
+
+
+def _step_heights_into(z: np.ndarray, offsets: np.ndarray, buf: Scratch) -> np.ndarray:
+    """`step_heights` of float32 elevations z: a (nx, ny) view into `buf`."""
+    lay = FlatPadding.of(z.shape, offsets)
+    zp = lay.pad(z, np.nan, buf=buf)  # NaN outside the grid: skipped like unknown cells
+    hi = window_reduce_padded(lay, zp, offsets, np.fmax, buf)
+    lo = window_reduce_padded(lay, zp, offsets, np.fmin, buf)
+    h = buf((lay.length,))
+    np.subtract(hi, lo, out=h, dtype=np.float64)  # max - min in float64, rounded to float32 below
+    centre = lay.grid(lo)
+    np.multiply(z, np.float32(0.0), out=centre)  # 0, or NaN where the centre is unknown (NaN or inf)
+    lay.grid(h)[...] += centre
+    out = buf((lay.length,), np.float32)
+    np.copyto(out, h, casting="same_kind")
+    return lay.grid(out)
 
 
 def step_layer(
@@ -176,13 +230,42 @@ def step_layer(
     critical_cells: int,
 ) -> np.ndarray:
     """Second step pass: step [m] (nx, ny) = min(h_max, n_crit / critical_cells * h_max); NaN out of reach."""
-    h = step_heights(elevation, resolution, first_radius)
-    stack = window_stack(h, disk_offsets(second_radius, resolution)).astype(np.float64)  # (K, nx, ny)
-    known = np.isfinite(stack).any(axis=0)
-    h_max = np.maximum(np.fmax.reduce(stack, axis=0), 0.0)  # stepMax starts at 0 in ETH's loop
-    n_crit = (stack > critical).sum(axis=0)
-    step = np.minimum(h_max, n_crit / float(critical_cells) * h_max)  # [m]
-    return np.where(known, step, np.nan)
+    z = np.asarray(elevation, dtype=np.float32)
+    with scratch() as buf:
+        return np.array(_step_layer_into(z, resolution, critical, first_radius, second_radius, critical_cells, buf))
+
+
+def _step_layer_into(
+    z: np.ndarray,
+    resolution: float,
+    critical: float,
+    first_radius: float,
+    second_radius: float,
+    critical_cells: int,
+    buf: Scratch,
+) -> np.ndarray:
+    """`step_layer` of float32 elevations z: a (nx, ny) float64 view into `buf`."""
+    h = _step_heights_into(z, disk_offsets(first_radius, resolution), buf)
+    offsets = disk_offsets(second_radius, resolution)
+    lay = FlatPadding.of(h.shape, offsets)
+    hp = lay.pad(h, np.nan, buf=buf)
+    h_max = window_reduce_padded(lay, hp, offsets, np.fmax, buf)  # NaN where no step height is in reach
+    h_min = window_reduce_padded(lay, hp, offsets, np.fmin, buf)  # finite iff a finite height is in reach
+    crit = np.greater(hp, np.float64(critical), out=buf((lay.size,), bool))  # compared in float64
+    count_dtype = np.uint8 if len(offsets) < 256 else np.int64
+    n_crit = buf((lay.length,), count_dtype)
+    n_crit.fill(0)
+    for di, dj in offsets.tolist():
+        np.add(n_crit, lay.shifted(crit, di, dj), out=n_crit, dtype=count_dtype)
+    step = buf((lay.length,))
+    np.copyto(step, h_max)
+    np.maximum(step, 0.0, out=step)  # stepMax starts at 0 in ETH's loop
+    t = np.divide(n_crit, float(critical_cells), out=buf((lay.length,)))
+    t *= step
+    np.minimum(step, t, out=step)  # [m]
+    np.multiply(h_min, np.float32(0.0), out=h_min)  # 0 where known, else NaN (the min of nothing / inf only)
+    step += h_min
+    return lay.grid(step)
 
 
 def step_traversability(
@@ -194,10 +277,28 @@ def step_traversability(
     critical_cells: int,
 ) -> np.ndarray:
     """t_step (nx, ny) float32 by ETH's two-pass step filter; defined wherever a step height lies in reach."""
-    step = step_layer(elevation, resolution, critical, first_radius, second_radius, critical_cells)
-    with np.errstate(invalid="ignore"):
-        out = np.where(step < critical, 1.0 - step / critical, 0.0)
-    return np.where(np.isfinite(step), out, np.nan).astype(np.float32)
+    z = np.asarray(elevation, dtype=np.float32)
+    out = np.empty(z.shape, dtype=np.float32)
+    with scratch() as buf:
+        step = _step_layer_into(z, resolution, critical, first_radius, second_radius, critical_cells, buf)
+        _traversability_into(step, critical, out, buf, keep_nan=True)
+    return out
+
+
+def _traversability_into(x: np.ndarray, critical: float, out: np.ndarray, buf: Scratch, keep_nan: bool) -> None:
+    """out (float32) = np.where(x < crit, 1 - x / crit, 0) of x >= 0 (float64); keep_nan: NaN where x is not finite.
+
+    Without keep_nan a NaN x gives 0. Computed as max(1 - x / crit, 0), which is the same number.
+    """
+    t = buf(x.shape)
+    np.divide(x, critical, out=t)
+    np.subtract(1.0, t, out=t)
+    if keep_nan:
+        np.maximum(t, 0.0, out=t)  # NaN stays NaN
+        t += np.multiply(x, 0.0, out=buf(x.shape))  # +0, or NaN where x is inf or NaN
+    else:
+        np.fmax(t, 0.0, out=t)  # NaN -> 0
+    np.copyto(out, t, casting="same_kind")
 
 
 def roughness(elevation: np.ndarray, normals: np.ndarray, resolution: float, radius: float) -> np.ndarray:
@@ -210,20 +311,38 @@ def roughness(elevation: np.ndarray, normals: np.ndarray, resolution: float, rad
     cells = np.flatnonzero(np.isfinite(z).ravel() & np.isfinite(nrm).all(axis=1))
     out = np.full(z.size, np.nan)
     if len(cells):
-        mom = window_moments(z, disk_offsets(radius, resolution), resolution, cells)
-        out[cells] = _roughness_of_cells(nrm[cells].T, mom)
+        with scratch() as buf:
+            mom = window_moments_into(z, disk_offsets(radius, resolution), resolution, cells, buf)
+            out[cells] = _roughness_into(np.ascontiguousarray(nrm[cells].T), mom, buf)
     return out.reshape(z.shape)
 
 
-def _roughness_of_cells(normal: np.ndarray, mom) -> np.ndarray:
-    """rho (M,) [m] from normals (3, M) and window moments: sqrt(n^T S n / (N - 1)), NaN for N = 1."""
-    nx, ny, nz = np.asarray(normal, dtype=np.float64)
+def _roughness_into(normal: np.ndarray, mom: WindowMoments, buf: Scratch) -> np.ndarray:
+    """rho (M,) [m] (in `buf`) from normals (3, M) and window moments: sqrt(n^T S n / (N - 1)), NaN for N = 1."""
+    nrm = buf(normal.shape)
+    np.copyto(nrm, normal)
+    nx, ny, nz = nrm
     sxx, syy, szz, sxy, sxz, syz = mom.scatter
-    # sum((n . (p_i - mu))^2) = n^T S n, S the un-normalised scatter matrix
-    ss = nx * nx * sxx + ny * ny * syy + nz * nz * szz + 2.0 * (nx * ny * sxy + nx * nz * sxz + ny * nz * syz)
+    # sum((n . (p_i - mu))^2) = n^T S n, S the un-normalised scatter matrix:
+    # nx nx sxx + ny ny syy + nz nz szz + 2 (nx ny sxy + nx nz sxz + ny nz syz), one ufunc a step
+    ss, t, u = buf(nx.shape), buf(nx.shape), buf(nx.shape)
+    for out, (p, q, s) in ((ss, (nx, nx, sxx)), (u, (nx, ny, sxy))):
+        np.multiply(p, q, out=out)
+        out *= s
+    for acc, (p, q, s) in ((ss, (ny, ny, syy)), (ss, (nz, nz, szz)), (u, (nx, nz, sxz)), (u, (ny, nz, syz))):
+        np.multiply(p, q, out=t)
+        t *= s
+        acc += t
+    u *= 2.0
+    ss += u
+    np.maximum(ss, 0.0, out=ss)
+    np.subtract(mom.count, 1.0, out=t)
     with np.errstate(invalid="ignore", divide="ignore"):
-        rho = np.sqrt(np.maximum(ss, 0.0) / (mom.count - 1.0))
-    return np.where(mom.count > 1, rho, np.nan)
+        np.divide(ss, t, out=ss)
+        np.sqrt(ss, out=ss)
+    lone = np.flatnonzero(np.less_equal(mom.count, 1.0, out=buf(nx.shape, bool)))
+    ss[lone] = np.nan
+    return ss
 
 
 def roughness_traversability(rho: np.ndarray, critical: float, known: np.ndarray) -> np.ndarray:
@@ -238,31 +357,46 @@ def dem_trav_layers(
 ) -> dict[str, np.ndarray]:
     """The four DEM-Trav layers (nx, ny) float32 of an elevation grid [m] (NaN unknown); optional normals."""
     p = params or DemTravParams()
-    z = np.asarray(elevation, dtype=np.float32).astype(np.float64)
+    z32 = np.asarray(elevation, dtype=np.float32)
+    z = z32.astype(np.float64)
     shape = z.shape
-    valid = np.isfinite(z)
-    cells = np.flatnonzero(valid)
-    normal_z = np.full(z.size, np.nan, dtype=np.float32)
-    rho = np.full(z.size, np.nan)
-    normals = np.full((3, z.size), np.nan, dtype=np.float32) if with_normals else None
-    if len(cells):
-        vec, mom = _normals_of_cells(z, cells, resolution, p.normal_radius, p.legacy_normals)  # (3, M) float32
-        normal_z[cells] = vec[2]
-        if normals is not None:
-            normals[:, cells] = vec
-        off_r = disk_offsets(p.roughness_radius, resolution)
-        if not np.array_equal(off_r, disk_offsets(p.normal_radius, resolution)):
-            mom = window_moments(z, off_r, resolution, cells)
-        rho[cells] = _roughness_of_cells(vec, mom)
+    cells = np.flatnonzero(np.isfinite(z))
+    every = len(cells) == z.size  # a fully observed grid: per-cell results are the layers, in order
     layers = {
-        SLOPE: slope_traversability(normal_z.reshape(shape), p.slope_critical),
-        STEP: step_traversability(
-            z, resolution, p.step_critical, p.step_first_radius, p.step_second_radius, p.step_critical_cells
-        ),
-        ROUGHNESS: roughness_traversability(rho.reshape(shape), p.roughness_critical, valid),
+        SLOPE: np.full(shape, np.nan, dtype=np.float32),
+        ROUGHNESS: np.full(shape, np.nan, dtype=np.float32),
     }
+    normals = np.full((3, z.size), np.nan, dtype=np.float32) if with_normals else None
+    with scratch() as buf:
+        if len(cells):
+            sel = None if every else cells
+            off_n = disk_offsets(p.normal_radius, resolution)
+            mom = window_moments_into(z, off_n, resolution, sel, buf, exact_tests=p.legacy_normals)
+            vec = _normals_into(mom, p.legacy_normals, buf)  # (3, M) float32
+            if normals is not None:
+                normals[:, cells] = vec
+            off_r = disk_offsets(p.roughness_radius, resolution)
+            if not np.array_equal(off_r, off_n):
+                mom = window_moments_into(z, off_r, resolution, sel, buf, exact_tests=False)
+            rho = _roughness_into(vec, mom, buf)
+            t_slope, t_rough = (
+                (layers[name].reshape(-1) if every else buf(cells.shape, np.float32)) for name in (SLOPE, ROUGHNESS)
+            )
+            _slope_traversability_into(vec[2], p.slope_critical, t_slope, buf)
+            _traversability_into(rho, p.roughness_critical, t_rough, buf, keep_nan=False)  # NaN rho -> 0
+            if not every:
+                layers[SLOPE].reshape(-1)[cells] = t_slope
+                layers[ROUGHNESS].reshape(-1)[cells] = t_rough
+        step = _step_layer_into(
+            z32, resolution, p.step_critical, p.step_first_radius, p.step_second_radius, p.step_critical_cells, buf
+        )
+        layers[STEP] = np.empty(shape, dtype=np.float32)
+        _traversability_into(step, p.step_critical, layers[STEP], buf, keep_nan=True)
     # float32 (slope + step + roughness) * float32(1/3): bit-identical to the golden layer
-    layers[TRAVERSABILITY] = (layers[SLOPE] + layers[STEP] + layers[ROUGHNESS]) * np.float32(1.0 / 3.0)
+    trav = np.add(layers[SLOPE], layers[STEP])
+    trav += layers[ROUGHNESS]
+    trav *= np.float32(1.0 / 3.0)
+    layers = {SLOPE: layers[SLOPE], STEP: layers[STEP], ROUGHNESS: layers[ROUGHNESS], TRAVERSABILITY: trav}
     if normals is not None:
         for k, axis in enumerate("xyz"):
             layers[f"surface_normal_{axis}"] = normals[k].reshape(shape)
