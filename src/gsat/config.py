@@ -62,6 +62,7 @@ class ModelConfig:
     latent_dim: int = 8  # z in R^8
     recon_hidden: int = 16
     dropout: float = 0.2
+    latent_activation: bool = True  # branches read BN + ReLU + dropout of z (authors' layout), else z itself
     empty_cells_unknown: bool = True  # maps mark cells without points unknown
 
 

@@ -36,6 +36,15 @@ def test_parameter_count_matches_the_authors_size():
     assert 11_000 <= n <= 12_000  # paper/authors: about 11.5k
 
 
+def test_latent_activation_switch_makes_the_branches_read_z_itself():
+    authors = build_model(ModelConfig(), 8, 8).head
+    plain = build_model(ModelConfig(latent_activation=False), 8, 8).head
+    assert authors.latent_bn is not None and plain.latent_bn is None
+    torch.manual_seed(0)
+    z = torch.randn(5, 8)
+    assert torch.equal(plain.eval().latent_act(z), z)
+
+
 def test_forward_selects_occupied_cells_or_all_cells():
     batch = _batch()
     net = GSATNet(batch.grid.nx, batch.grid.ny)

@@ -189,4 +189,5 @@ def build_model(cfg, nx: int, ny: int) -> GSATNet:
         latent_dim=cfg.latent_dim,
         recon_hidden=cfg.recon_hidden,
         dropout=cfg.dropout,
+        latent_activation=cfg.latent_activation,
     )
