@@ -5,8 +5,10 @@ import pytest
 
 from gsat.bev import Grid
 from gsat.supervision import (
+    SupervisionParams,
     level_points,
     poses_in_levelled_frame,
+    scan_trajectory,
     select_sample_scans,
     sequence_tau,
     supervision_grid,
@@ -103,3 +105,23 @@ def test_sample_selection():
     idx = select_sample_scans(times, cmd, period=0.3)
     assert idx[0] == 5 and np.all(np.diff(times[idx]) >= 0.3 - 1e-9)
     assert len(select_sample_scans(times, None, period=0.3)) == 7
+
+
+def test_window_counted_in_samples_spans_n_sample_periods_of_frames():
+    # 10 Hz frames at 1 m/s: 50 samples of 0.3 s = 15 s = 15 m of path; 50 frames would be 5 s = 5 m
+    n = 300
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 3] = np.arange(n) * 0.1
+    times = np.arange(n) * 0.1
+    by_samples = SupervisionParams(window=50, sample_period=0.3, window_unit="samples")
+    by_frames = SupervisionParams(window=50, sample_period=0.3, window_unit="frames")
+    assert by_samples.window_span == pytest.approx(15.0) and by_frames.window_span is None
+    traj_s, _ = scan_trajectory(poses, np.ones(n), 10, by_samples, times)
+    traj_f, _ = scan_trajectory(poses, np.ones(n), 10, by_frames, times)
+    assert traj_s[:, 0].max() == pytest.approx(15.0, abs=0.11)  # the last pose within 15 s
+    assert traj_f[:, 0].max() == pytest.approx(5.0, abs=0.11)
+    assert traj_s[:, 0].min() >= 1.5 - 1e-6 and np.allclose(np.diff(traj_s[:, 0]), 0.2, atol=0.11)
+    with pytest.raises(ValueError, match="pose times"):
+        scan_trajectory(poses, np.ones(n), 10, by_samples)
+    with pytest.raises(ValueError, match="window_unit"):
+        SupervisionParams(window_unit="seconds")

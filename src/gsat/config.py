@@ -33,7 +33,8 @@ class SupervisionConfig:
 
     eta: float = 20.0  # sigmoid sharpness [s^2/m^2]
     v_th: float = 0.2  # midpoint of the sigmoid, on v_error [m^2/s^2]
-    window: int = 50  # n: number of future poses per scan
+    window: int = 50  # n: future samples (or frames, see window_unit) supervising each scan
+    window_unit: str = "samples"  # "samples": n x sample_period seconds of poses (authors: 50 x 0.3 s); "frames"
     min_gap: float = 0.2  # [m] poses thinned to at least this spacing
     near_range: float = 1.5  # [m] poses (and points) closer than this to the sensor are dropped
     footprint_length: float = 1.2  # [m] along the heading
@@ -88,9 +89,8 @@ class HypersphereConfig:
     calibrate_bn: bool = True  # BN running statistics from one pass over the data before the epoch-0 centre
     unit_radius: bool = True  # after each radius update, rescale the latent so that r = 1 (function-preserving)
     # split the unlabeled cells (eq. 9) in training by the eval-mode head's latents, in which o and r were
-    # estimated (training-mode latents lie several r further out: BN batch statistics, dropout); off until
-    # Tables I and II are measured with it (see README)
-    eval_split: bool = False
+    # estimated (training-mode latents lie several r further out: BN batch statistics, dropout; see README)
+    eval_split: bool = True
 
 
 @dataclass
@@ -226,6 +226,8 @@ def _validate(cfg: Config) -> None:
                 raise ConfigError(f"{sec}.{name}: must be positive")
     if cfg.grid.z_min >= cfg.grid.z_max:
         raise ConfigError("grid.z_min must be below grid.z_max")
+    if cfg.supervision.window_unit not in ("samples", "frames"):
+        raise ConfigError(f"supervision.window_unit: '{cfg.supervision.window_unit}' is not one of samples, frames")
     if cfg.pillars.max_points < 1:
         raise ConfigError("pillars.max_points: must be at least 1")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 0:

@@ -9,6 +9,7 @@ import numpy as np
 from gsat.bev import Grid
 
 UNVISITED = -1.0
+WINDOW_UNITS = ("samples", "frames")  # what the trajectory window n counts
 
 
 # ----------------------------------------------------------------------------- tau
@@ -126,10 +127,21 @@ def thin_by_distance(xy: np.ndarray, min_gap: float) -> np.ndarray:
 
 
 def trajectory_window(
-    poses: np.ndarray, t: int, window: int = 50, min_gap: float = 0.2, near_range: float = 1.5
+    poses: np.ndarray, t: int, window: int = 50, min_gap: float = 0.2, near_range: float = 1.5,
+    times: np.ndarray | None = None, span: float | None = None,
 ) -> np.ndarray:
-    """Indices of the poses supervising scan t: the next `window` poses, thinned, near-range ones dropped."""
-    idx = np.arange(t, min(t + window + 1, len(poses)))
+    """Indices of the poses supervising scan t: the next `window` poses, thinned, near-range ones dropped.
+
+    With `times` (one per pose [s]) and `span` [s], the window is every pose up to `span` seconds after
+    scan t instead (then thinned): the authors count n = 50 rows of a log written once per sample
+    (0.3 s), i.e. 15 s of driving, not 50 LiDAR frames (5 s at 10 Hz, which ends the positives ~4.5 m
+    ahead of a 1 m/s robot and leaves the rest of the crop without a single positive cell).
+    """
+    if times is not None and span is not None:
+        stop = int(np.searchsorted(times, times[t] + span + 1e-9, side="right"))
+        idx = np.arange(t, max(stop, t + 1))
+    else:
+        idx = np.arange(t, min(t + window + 1, len(poses)))
     pos = poses[idx, :3, 3]
     idx = idx[thin_by_distance(pos[:, :2], min_gap)]
     dist = np.linalg.norm(poses[idx, :2, 3] - poses[t, :2, 3], axis=1)
@@ -201,6 +213,16 @@ class SupervisionParams:
     footprint_width: float = 1.0
     sample_period: float = 0.3
     require_motion: bool = True
+    window_unit: str = "samples"  # n counts samples (n x sample_period seconds of poses) or "frames"
+
+    def __post_init__(self):
+        if self.window_unit not in WINDOW_UNITS:
+            raise ValueError(f"supervision.window_unit {self.window_unit!r}: expected one of {', '.join(WINDOW_UNITS)}")
+
+    @property
+    def window_span(self) -> float | None:
+        """Duration [s] of the trajectory window when it counts samples, None when it counts frames."""
+        return self.window * self.sample_period if self.window_unit == "samples" else None
 
 
 def supervision_params(cfg) -> SupervisionParams:
@@ -208,7 +230,7 @@ def supervision_params(cfg) -> SupervisionParams:
     return SupervisionParams(
         eta=cfg.eta, v_th=cfg.v_th, window=cfg.window, min_gap=cfg.min_gap, near_range=cfg.near_range,
         footprint_length=cfg.footprint_length, footprint_width=cfg.footprint_width,
-        sample_period=cfg.sample_period, require_motion=cfg.require_motion,
+        sample_period=cfg.sample_period, require_motion=cfg.require_motion, window_unit=cfg.window_unit,
     )
 
 
@@ -228,9 +250,15 @@ def select_sample_scans(
 
 
 def scan_trajectory(
-    poses: np.ndarray, tau: np.ndarray, t: int, params: SupervisionParams
+    poses: np.ndarray, tau: np.ndarray, t: int, params: SupervisionParams, times: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Supervising trajectory of scan t in its levelled frame: traj (K, 4) float32 and tau (K,) float32."""
-    idx = trajectory_window(poses, t, params.window, params.min_gap, params.near_range)
+    """Supervising trajectory of scan t in its levelled frame: traj (K, 4) float32 and tau (K,) float32.
+
+    `times` (one per pose [s]) is needed when the window counts samples (`params.window_unit`).
+    """
+    span = params.window_span
+    if span is not None and times is None:
+        raise ValueError("scan_trajectory: a window counted in samples needs the pose times")
+    idx = trajectory_window(poses, t, params.window, params.min_gap, params.near_range, times, span)
     traj = poses_in_levelled_frame(poses[idx], poses[t]).astype(np.float32)
     return traj, np.asarray(tau[idx], dtype=np.float32)

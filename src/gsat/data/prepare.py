@@ -55,7 +55,7 @@ def build_sample(
     keep = (r2 <= keep_radius**2) & (pts[:, 2] >= z_keep[0]) & (pts[:, 2] <= z_keep[1])
     if drop_near_points:
         keep &= r2 >= params.near_range**2
-    traj, traj_tau = scan_trajectory(seq.poses, tau, t, params)
+    traj, traj_tau = scan_trajectory(seq.poses, tau, t, params, seq.times)
     semantic = frame.semantic[keep] if frame.labels is not None else None
     return Sample(points=pts[keep], traj=traj, tau=traj_tau, semantic=semantic, sequence=seq.name,
                   index=t, stamp=frame.stamp)
