@@ -69,3 +69,29 @@ def test_prepare_skips_up_to_date_and_rebuilds_on_change(tmp_path):
     assert not row["skipped"]
     (row,) = prepare(*args, SupervisionParams(window=10), Ontology(), force=True, progress=False)
     assert not row["skipped"]
+
+
+def test_a_cache_given_as_data_warns_when_its_supervision_differs_from_the_config(tmp_path, caplog):
+    from gsat.config import Config
+    from gsat.data.dataset import ensure_cache
+
+    data = _drive(tmp_path)
+    cache = tmp_path / "cache"
+    prepare(data, ["00"], cache, Grid.centered(12, 12, 0.15), (-2, 2), SupervisionParams(), Ontology(),
+            progress=False)
+    cfg = Config()
+    with caplog.at_level("WARNING"):
+        assert ensure_cache(cache, ["00"], tmp_path / "unused", cfg, progress=False) == cache
+    assert not caplog.records  # prepared with the config's settings
+    cfg.supervision.window_unit = "frames"
+    with caplog.at_level("WARNING"):
+        ensure_cache(cache, ["00"], tmp_path / "unused", cfg, progress=False)
+    (rec,) = caplog.records
+    assert "00/index.json" in rec.message
+    assert "window_unit 'samples' in the cache, 'frames' in the config" in rec.message
+    index = cache / "00" / "index.json"  # a cache of an older gsat: no record at all
+    index.write_text(index.read_text().replace('"supervision"', '"unrecorded"'))
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        ensure_cache(cache, ["00"], tmp_path / "unused", Config(), progress=False)
+    assert "did not record its supervision" in caplog.records[0].message

@@ -16,7 +16,7 @@ import ctypes
 import logging
 import math
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -269,6 +269,29 @@ def is_cache(path: Path, sequences: Sequence[str]) -> bool:
     return all((Path(path) / s / INDEX_FILE).is_file() for s in sequences)
 
 
+def warn_supervision_mismatch(cache: Path, sequences: Sequence[str], wanted: dict) -> list[str]:
+    """Warn (and return the messages) for each cached sequence prepared with other supervision settings.
+
+    A cache given as --data is used as it is: its G and trajectories were made when it was prepared.
+    """
+    messages = []
+    for s in dict.fromkeys(sequences):
+        stored = (read_index(cache, s) or {}).get("supervision")
+        if stored is None:
+            msg = (f"{cache / s / INDEX_FILE}: prepared by an older gsat that did not record its supervision "
+                   "settings (before the 15 s trajectory window); run `gsat prepare --force` to rebuild it")
+        else:
+            diff = {k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v}
+            if not diff:
+                continue
+            msg = (f"{cache / s / INDEX_FILE}: prepared with other supervision settings ("
+                   + ", ".join(f"{k} {a!r} in the cache, {b!r} in the config" for k, (a, b) in diff.items())
+                   + "); the cache's are used, run `gsat prepare --force` to rebuild it")
+        log.warning(msg)
+        messages.append(msg)
+    return messages
+
+
 def ensure_cache(data: Path, sequences: Sequence[str], cache: Path, cfg, progress: bool = True) -> Path:
     """`data` itself when it is a cache of the sequences, else `gsat prepare` of the folder dataset into `cache`."""
     from gsat.data.ontology import load_ontology
@@ -277,6 +300,7 @@ def ensure_cache(data: Path, sequences: Sequence[str], cache: Path, cfg, progres
 
     data = Path(data)
     if is_cache(data, sequences):
+        warn_supervision_mismatch(data, sequences, asdict(supervision_params(cfg.supervision)))
         return data
     if not data.exists():
         raise DataError(f"{data}: no such dataset or cache folder")

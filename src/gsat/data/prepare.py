@@ -91,6 +91,7 @@ def prepare_sequence(
         positives += int((g >= 0).sum())
     write_index(cache, seq.name, {
         "version": CACHE_VERSION, "gsat": __version__, "fingerprint": fp, "source": str(seq.path),
+        "supervision": asdict(params),
         "grid": asdict(grid), "z_range": list(z_range), "samples": written,
         "labels": any(p is not None for p in seq.label_paths), "velocity": seq.cmd_vel is not None,
     })
