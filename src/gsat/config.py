@@ -158,6 +158,7 @@ class Config:
 
 
 LOSS_MODES = ("none", "all_unlabeled", "anomalous_only", "normal_anomalous")
+WINDOW_UNITS = ("samples", "frames")  # what the supervision window n counts
 
 
 def _field_types(cls: type) -> dict[str, Any]:
@@ -226,8 +227,9 @@ def _validate(cfg: Config) -> None:
                 raise ConfigError(f"{sec}.{name}: must be positive")
     if cfg.grid.z_min >= cfg.grid.z_max:
         raise ConfigError("grid.z_min must be below grid.z_max")
-    if cfg.supervision.window_unit not in ("samples", "frames"):
-        raise ConfigError(f"supervision.window_unit: '{cfg.supervision.window_unit}' is not one of samples, frames")
+    if cfg.supervision.window_unit not in WINDOW_UNITS:
+        raise ConfigError(f"supervision.window_unit: '{cfg.supervision.window_unit}' is not one of "
+                          f"{', '.join(WINDOW_UNITS)}")
     if cfg.pillars.max_points < 1:
         raise ConfigError("pillars.max_points: must be at least 1")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 0:

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from gsat.bev import Grid
+from gsat.config import WINDOW_UNITS
 
 UNVISITED = -1.0
-WINDOW_UNITS = ("samples", "frames")  # what the trajectory window n counts
 
 
 # ----------------------------------------------------------------------------- tau

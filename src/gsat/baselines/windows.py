@@ -184,21 +184,13 @@ def _layout_positions(nx: int, ny: int, reach: int) -> np.ndarray:
     return out
 
 
-def window_reduce(
-    values: np.ndarray, offsets: np.ndarray, ufunc: np.ufunc, fill, buf: Scratch | None = None
-) -> tuple[np.ndarray, FlatPadding]:
-    """ufunc.reduce over the window of every cell: (length,) on the layout, which is returned with it.
-
-    `fill` stands for the cells outside the grid (e.g. NaN with np.fmax / np.fmin, which skip NaN).
-    """
-    lay = FlatPadding.of(values.shape, offsets)
-    return window_reduce_padded(lay, lay.pad(values, fill, buf=buf), offsets, ufunc, buf), lay
-
-
 def window_reduce_padded(
     lay: FlatPadding, flat: np.ndarray, offsets: np.ndarray, ufunc: np.ufunc, buf: Scratch | None = None
 ) -> np.ndarray:
-    """`window_reduce` of an array already padded on the layout (`FlatPadding.pad`): (length,)."""
+    """ufunc.reduce over the window of every cell of an array padded on the layout (`FlatPadding.pad`): (length,).
+
+    The padding's fill stands for the cells outside the grid (e.g. NaN with np.fmax / np.fmin, which skip NaN).
+    """
     out = (buf or Scratch(keep=False))((lay.length,), flat.dtype)
     np.copyto(out, lay.shifted(flat, *offsets[0]))
     for di, dj in offsets[1:].tolist():
