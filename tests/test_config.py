@@ -41,6 +41,7 @@ def test_int_accepted_for_float_but_not_reverse():
         ("train.epochs=abc", "expected an integer"),
         ("augment.flip=maybe", "expected true/false"),
         ("loss.mode=bogus", "is not one of"),
+        ("loss.unlabeled_mean=bogus", "loss.unlabeled_mean.*is not one of"),
         ("trainepochs", "section.key=value"),
     ],
 )

@@ -7,6 +7,7 @@ import torch
 
 from gsat.config import LossConfig
 from gsat.losses import (
+    CellSets,
     LossParams,
     anomaly_loss,
     cell_sets,
@@ -143,3 +144,22 @@ def test_reconstruction_target_is_detached():
     loss.backward()
     assert q.grad is None and recon.grad is not None
     assert recon.grad[2].abs().sum() == 0  # the unlabeled cell does not enter
+
+
+def test_unlabeled_mean_weighs_every_unlabeled_cell_alike():
+    s = cell_sets(TARGET, OCCUPIED, SQ.sqrt(), 1.0, "normal_anomalous")  # 1 normal, 2 anomalous cells
+    expected = (1 + 4) / 2 + (0.25 + 1 / (9 + ZETA) + 1 / (4 + ZETA)) / 1.5  # sums over N_u / 2 = 1.5
+    assert anomaly_loss(SQ, s, ZETA, "unlabeled").item() == pytest.approx(expected)
+    # equally large sets: the same as the paper's per-set means
+    far = s.anomalous & (SQ > 5)
+    even = CellSets(s.positive, s.normal | far, s.normal, far)
+    assert anomaly_loss(SQ, even, ZETA, "unlabeled").item() == pytest.approx(
+        anomaly_loss(SQ, even, ZETA, "per_set").item())
+    # a cell's gradient does not depend on how many cells share its side of the sphere
+    z = SQ.clone().requires_grad_(True)
+    anomaly_loss(z, s, ZETA, "unlabeled").backward()
+    assert z.grad[2].item() == pytest.approx(1 / 1.5)  # the normal cell: d(sq)/1.5
+    with pytest.raises(ValueError):
+        LossParams(unlabeled_mean="bogus")
+    no_unlabeled = CellSets(s.positive, s.unlabeled & False, s.normal & False, s.anomalous & False)
+    assert anomaly_loss(SQ, no_unlabeled, ZETA, "unlabeled").item() == pytest.approx(2.5)

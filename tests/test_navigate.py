@@ -166,3 +166,7 @@ def test_cli_prepare_trains_the_models_then_runs_or_stops(tmp_path, monkeypatch,
     assert main(["navigate", "--all", "--prepare", "--models", models, "--trials", "2"]) == 0
     assert calls["navigate"]["models"] == models and calls["navigate"]["trials"] == 2
     assert main(["navigate", "--prepare"]) == 2  # needs --models
+    assert main(["navigate", "--prepare", "--models", models, "--trials", "0",
+                 "--train-set", "loss.unlabeled_mean=unlabeled"]) == 0
+    assert calls["prepare"][1]["cfg"].loss.unlabeled_mean == "unlabeled"
+    assert main(["navigate", "--prepare", "--models", models, "--trials", "0", "--train-set", "loss.bogus=1"]) == 2

@@ -355,8 +355,12 @@ def cmd_navigate(args) -> int:
     if args.prepare:
         if not args.models:
             raise CommandError("--prepare needs --models DIR (where the recordings and models are written)")
+        from gsat.config import load_config
+
+        extra = {"cfg": load_config(None, args.train_set)} if args.train_set else {}
         manifest = prepare_nav_models(args.models, world_seed_train=args.train_world_seed, sequences=args.sequences,
-                                      frames=args.frames, epochs=args.epochs, seed=args.seed, device=args.device)
+                                      frames=args.frames, epochs=args.epochs, seed=args.seed, device=args.device,
+                                      **extra)
         print(f"models in {args.models}: GSAT {manifest['gsat_checkpoint']}, LeSTA {manifest['lesta_checkpoint']} "
               f"(trained on {', '.join(manifest['train_seqs'])}, validated on {', '.join(manifest['val_seqs'])})")
         if args.trials == 0:
@@ -607,6 +611,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--frames", type=int, default=1200, help="frames per recorded sequence")
     g.add_argument("--epochs", type=int, default=25, help="GSAT training epochs")
     g.add_argument("--device", default="cpu", help="training device: cpu | cuda | auto")
+    g.add_argument("--train-set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                   help="GSAT training config override, e.g. loss.unlabeled_mean=unlabeled (repeatable)")
     p.set_defaults(func=cmd_navigate)
 
     p = sub.add_parser("demo", help="run the pipeline on built-in data (what `make demo` runs)")

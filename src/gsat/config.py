@@ -78,6 +78,7 @@ class LossConfig:
     zeta: float = 1e-6
     include_empty: bool = False  # supervise cells without points as unlabeled (the paper does)
     recon_standardize: bool = True  # eq. 11 target: detached q z-scored per feature over the batch
+    unlabeled_mean: str = "per_set"  # eq. 10's normal and anomalous terms: per-set means (paper) | "unlabeled"
 
 
 @dataclass
@@ -159,6 +160,7 @@ class Config:
 
 LOSS_MODES = ("none", "all_unlabeled", "anomalous_only", "normal_anomalous")
 WINDOW_UNITS = ("samples", "frames")  # what the supervision window n counts
+UNLABELED_MEANS = ("per_set", "unlabeled")  # how eq. 10 averages its normal and anomalous terms
 
 
 def _field_types(cls: type) -> dict[str, Any]:
@@ -221,6 +223,9 @@ def merge_section(section: Any, values: dict, where: str) -> None:
 def _validate(cfg: Config) -> None:
     if cfg.loss.mode not in LOSS_MODES:
         raise ConfigError(f"loss.mode: '{cfg.loss.mode}' is not one of {', '.join(LOSS_MODES)}")
+    if cfg.loss.unlabeled_mean not in UNLABELED_MEANS:
+        raise ConfigError(f"loss.unlabeled_mean: '{cfg.loss.unlabeled_mean}' is not one of "
+                          f"{', '.join(UNLABELED_MEANS)}")
     for name in ("length_x", "length_y", "resolution"):
         for sec in ("grid", "evaluation"):
             if getattr(getattr(cfg, sec), name) <= 0:

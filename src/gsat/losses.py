@@ -6,6 +6,15 @@ Cell sets (all masks (N,) over the cells the head ran on):
     normal     unlabeled with d <= r, used only by `normal_anomalous`
     anomalous  unlabeled with d > r (`anomalous_only`, `normal_anomalous`), or every unlabeled cell
                (`all_unlabeled`); `none` uses neither (Deep-SVDD: positives only)
+
+`unlabeled_mean` (eq. 10's normal and anomalous terms):
+    per_set    the paper: each term is the mean over its own set.
+    unlabeled  each term is its set's sum over N_u / 2, N_u = |unlabeled| (= |normal| + |anomalous| in
+               `normal_anomalous`, where it equals the paper when the two sets are equally large). Every
+               unlabeled cell then weighs the same on either side of the sphere. With per-set means, a
+               cell just outside r is pushed N_n / N_a times harder than one just inside is pulled; the
+               push wins while normals outnumber anomalies, and the normal share of the unlabeled cells
+               drifts towards 1/2 over the epochs whatever the terrain holds (measured in the README).
 """
 
 from __future__ import annotations
@@ -14,7 +23,7 @@ from dataclasses import dataclass
 
 import torch
 
-from gsat.config import LOSS_MODES
+from gsat.config import LOSS_MODES, UNLABELED_MEANS
 from gsat.hypersphere import split_unlabeled
 
 
@@ -29,10 +38,13 @@ class LossParams:
     zeta: float = 1e-6
     include_empty: bool = False
     recon_standardize: bool = True
+    unlabeled_mean: str = "per_set"
 
     def __post_init__(self):
         if self.mode not in LOSS_MODES:
             raise ValueError(f"loss mode '{self.mode}' is not one of {', '.join(LOSS_MODES)}")
+        if self.unlabeled_mean not in UNLABELED_MEANS:
+            raise ValueError(f"unlabeled_mean '{self.unlabeled_mean}' is not one of {', '.join(UNLABELED_MEANS)}")
 
 
 def loss_params(cfg) -> LossParams:
@@ -45,6 +57,7 @@ def loss_params(cfg) -> LossParams:
         zeta=cfg.zeta,
         include_empty=cfg.include_empty,
         recon_standardize=cfg.recon_standardize,
+        unlabeled_mean=cfg.unlabeled_mean,
     )
 
 
@@ -117,11 +130,19 @@ def cell_sets(
     return CellSets(positive, unlabeled, normal, anomalous)
 
 
-def anomaly_loss(sq_distance: torch.Tensor, sets: CellSets, zeta: float = 1e-6) -> torch.Tensor:
-    """Eq. 10: mean ||z_p - o||^2 + mean ||z_n - o||^2 + mean (||z_a - o||^2 + zeta)^-1; empty set -> 0."""
+def anomaly_loss(sq_distance: torch.Tensor, sets: CellSets, zeta: float = 1e-6,
+                 unlabeled_mean: str = "per_set") -> torch.Tensor:
+    """Eq. 10: mean ||z_p - o||^2 + mean ||z_n - o||^2 + mean (||z_a - o||^2 + zeta)^-1; empty set -> 0.
+
+    `unlabeled_mean="unlabeled"`: the normal and anomalous sums are divided by N_u / 2 instead (module doc).
+    """
     pull_pos = masked_mean(sq_distance, sets.positive)
-    pull_normal = masked_mean(sq_distance, sets.normal)
-    push = masked_mean(1.0 / (sq_distance + zeta), sets.anomalous)
+    push_each = 1.0 / (sq_distance + zeta)  # (N,)
+    if unlabeled_mean == "per_set":
+        return pull_pos + masked_mean(sq_distance, sets.normal) + masked_mean(push_each, sets.anomalous)
+    half = (0.5 * sets.unlabeled.sum().to(sq_distance.dtype)).clamp(min=0.5)  # N_u / 2 (sums are 0 when N_u = 0)
+    pull_normal = (sq_distance * sets.normal.to(sq_distance.dtype)).sum() / half
+    push = (push_each * sets.anomalous.to(sq_distance.dtype)).sum() / half
     return pull_pos + pull_normal + push
 
 
@@ -178,7 +199,7 @@ def gsat_loss(
     sq = (latent - center.to(device=latent.device, dtype=torch.float32)).pow(2).sum(dim=1)  # (N,)
     dist = sq.detach().sqrt() if split_distance is None else split_distance.detach().float()
     sets = cell_sets(target, occupied, dist, radius, params.mode, params.include_empty)
-    anom = anomaly_loss(sq, sets, params.zeta)
+    anom = anomaly_loss(sq, sets, params.zeta, params.unlabeled_mean)
     rec = reconstruction_loss(recon, q, sets.positive, params.recon_standardize)
     reg = regression_loss(tau_pred, target, sets)
     total = params.lambda_anom * anom + params.lambda_recon * rec + params.lambda_reg * reg
