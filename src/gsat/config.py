@@ -161,6 +161,8 @@ class Config:
 LOSS_MODES = ("none", "all_unlabeled", "anomalous_only", "normal_anomalous")
 WINDOW_UNITS = ("samples", "frames")  # what the supervision window n counts
 UNLABELED_MEANS = ("per_set", "unlabeled")  # how eq. 10 averages its normal and anomalous terms
+_CHOICES = (("loss", "mode", LOSS_MODES), ("loss", "unlabeled_mean", UNLABELED_MEANS),
+            ("supervision", "window_unit", WINDOW_UNITS))  # (section, key, allowed values) checked by _validate
 
 
 def _field_types(cls: type) -> dict[str, Any]:
@@ -221,20 +223,16 @@ def merge_section(section: Any, values: dict, where: str) -> None:
 
 
 def _validate(cfg: Config) -> None:
-    if cfg.loss.mode not in LOSS_MODES:
-        raise ConfigError(f"loss.mode: '{cfg.loss.mode}' is not one of {', '.join(LOSS_MODES)}")
-    if cfg.loss.unlabeled_mean not in UNLABELED_MEANS:
-        raise ConfigError(f"loss.unlabeled_mean: '{cfg.loss.unlabeled_mean}' is not one of "
-                          f"{', '.join(UNLABELED_MEANS)}")
+    for sec, key, allowed in _CHOICES:
+        value = getattr(getattr(cfg, sec), key)
+        if value not in allowed:
+            raise ConfigError(f"{sec}.{key}: '{value}' is not one of {', '.join(allowed)}")
     for name in ("length_x", "length_y", "resolution"):
         for sec in ("grid", "evaluation"):
             if getattr(getattr(cfg, sec), name) <= 0:
                 raise ConfigError(f"{sec}.{name}: must be positive")
     if cfg.grid.z_min >= cfg.grid.z_max:
         raise ConfigError("grid.z_min must be below grid.z_max")
-    if cfg.supervision.window_unit not in WINDOW_UNITS:
-        raise ConfigError(f"supervision.window_unit: '{cfg.supervision.window_unit}' is not one of "
-                          f"{', '.join(WINDOW_UNITS)}")
     if cfg.pillars.max_points < 1:
         raise ConfigError("pillars.max_points: must be at least 1")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 0:
