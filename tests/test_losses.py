@@ -163,3 +163,19 @@ def test_unlabeled_mean_weighs_every_unlabeled_cell_alike():
         LossParams(unlabeled_mean="bogus")
     no_unlabeled = CellSets(s.positive, s.unlabeled & False, s.normal & False, s.anomalous & False)
     assert anomaly_loss(SQ, no_unlabeled, ZETA, "unlabeled").item() == pytest.approx(2.5)
+
+
+def test_reconstruction_of_the_positive_rows_only_gives_the_same_loss():
+    torch.manual_seed(0)
+    q = torch.randn(7, 2)
+    rows = torch.tensor([True, True, False, False, True, False, False])  # the positives and one extra cell
+    full = reconstruction_loss(RECON, q, TARGET >= 0)
+    part = reconstruction_loss(RECON[rows], q, TARGET >= 0, rows=rows)  # target still z-scored over all 7 cells
+    assert part.item() == pytest.approx(full.item(), rel=1e-6)
+    params = LossParams(zeta=ZETA)
+    a = gsat_loss(LATENT, TAU, RECON, q, TARGET, OCCUPIED, CENTER, 1.0, params)
+    b = gsat_loss(LATENT, TAU, RECON[rows], q, TARGET, OCCUPIED, CENTER, 1.0, params, recon_rows=rows)
+    assert b.total.item() == pytest.approx(a.total.item(), rel=1e-6)
+    missing = torch.tensor([True, False, False, False, True, False, False])  # positive cell 1 not reconstructed
+    with pytest.raises(ValueError, match="not reconstructed"):
+        gsat_loss(LATENT, TAU, RECON[missing], q, TARGET, OCCUPIED, CENTER, 1.0, params, recon_rows=missing)

@@ -146,27 +146,35 @@ def anomaly_loss(sq_distance: torch.Tensor, sets: CellSets, zeta: float = 1e-6,
     return pull_pos + pull_normal + push
 
 
-def reconstruction_target(q: torch.Tensor, standardize: bool = True, eps: float = 1e-3) -> torch.Tensor:
-    """The DETACHED q the head receives (N, D), z-scored per feature over the batch's cells when `standardize`."""
+def reconstruction_target(q: torch.Tensor, standardize: bool = True, eps: float = 1e-3,
+                          rows: torch.Tensor | None = None) -> torch.Tensor:
+    """The DETACHED q the head receives (N, D), z-scored per feature over the batch's cells when `standardize`.
+
+    rows (N,) bool: return only those cells (K, D), still z-scored by the statistics of all N cells.
+    """
     q = q.detach()
+    picked = q if rows is None else q[rows]  # (K, D)
     if not standardize:
-        return q
+        return picked
     mean = q.mean(dim=0)  # (D,)
     var = ((q * q).mean(dim=0) - mean * mean).clamp(min=0.0)  # (D,) population variance; 5x faster than std
-    return (q - mean) / (var.sqrt() + eps)
+    return (picked - mean) / (var.sqrt() + eps)
 
 
 def reconstruction_loss(recon: torch.Tensor, q: torch.Tensor, positive: torch.Tensor,
-                        standardize: bool = True) -> torch.Tensor:
+                        standardize: bool = True, rows: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. 11 as an MSE: squared error averaged over the D feature dims, then over positive cells.
+
+    recon (N, D) for every cell of q (N, D), or (K, D) for the cells `rows` (N,) bool only, which must
+    include every positive (the training path reconstructs just the positives: ~10x less head work).
 
     The target is the detached q the head receives, z-scored per feature over the batch: the backbone
     can lower the loss neither by shrinking its features (the authors' defect) nor by scaling them,
     so the latent must keep the variation of q among positive cells and cannot collapse to a point.
     (Eq. 11's squared norm = D times this value; lambda_recon absorbs it.)
     """
-    per_cell = (recon - reconstruction_target(q, standardize)).pow(2).mean(dim=1)  # (N,)
-    return masked_mean(per_cell, positive)
+    per_cell = (recon - reconstruction_target(q, standardize, rows=rows)).pow(2).mean(dim=1)  # (K,)
+    return masked_mean(per_cell, positive if rows is None else positive[rows])
 
 
 def regression_loss(tau_pred: torch.Tensor, target: torch.Tensor, sets: CellSets) -> torch.Tensor:
@@ -187,12 +195,14 @@ def gsat_loss(
     radius: float | None,
     params: LossParams,
     split_distance: torch.Tensor | None = None,
+    recon_rows: torch.Tensor | None = None,
 ) -> LossBreakdown:
     """Eq. 13: lambda_anom * L_anom + lambda_recon * L_recon + lambda_reg * L_reg over the cells (N,).
 
-    latent (N, L), tau_pred (N,), recon (N, D), q (N, D), target = G at the cells (N,), occupied (N,),
-    center (L,), radius (None allowed for modes `none` and `all_unlabeled`); split_distance (N,): the
-    distances that split the unlabeled cells (eq. 9), default ||latent - center||.
+    latent (N, L), tau_pred (N,), recon (N, D) or (K, D) at the cells recon_rows (N,) bool (which must
+    include every positive), q (N, D), target = G at the cells (N,), occupied (N,), center (L,), radius
+    (None allowed for modes `none` and `all_unlabeled`); split_distance (N,): the distances that split
+    the unlabeled cells (eq. 9), default ||latent - center||.
     """
     # float32 throughout: under AMP the head emits fp16, where (d^2 + zeta)^-1 can overflow.
     latent, tau_pred, recon, q = latent.float(), tau_pred.float(), recon.float(), q.float()
@@ -200,11 +210,15 @@ def gsat_loss(
     dist = sq.detach().sqrt() if split_distance is None else split_distance.detach().float()
     sets = cell_sets(target, occupied, dist, radius, params.mode, params.include_empty)
     anom = anomaly_loss(sq, sets, params.zeta, params.unlabeled_mean)
-    rec = reconstruction_loss(recon, q, sets.positive, params.recon_standardize)
+    rec = reconstruction_loss(recon, q, sets.positive, params.recon_standardize, recon_rows)
     reg = regression_loss(tau_pred, target, sets)
     total = params.lambda_anom * anom + params.lambda_recon * rec + params.lambda_reg * reg
-    counts = torch.stack([sets.positive.sum(), sets.normal.sum(), sets.anomalous.sum(), sets.unlabeled.sum()])
-    n_pos, n_normal, n_anom, n_unl = counts.tolist()  # one device sync
+    missing = torch.zeros_like(sets.positive) if recon_rows is None else sets.positive & ~recon_rows
+    counts = torch.stack([sets.positive.sum(), sets.normal.sum(), sets.anomalous.sum(), sets.unlabeled.sum(),
+                          missing.sum()])
+    n_pos, n_normal, n_anom, n_unl, n_missing = counts.tolist()  # one device sync
+    if n_missing:
+        raise ValueError(f"{n_missing} positive cells were not reconstructed (recon_rows must include every positive)")
     return LossBreakdown(
         total=total,
         anom=anom.detach(),

@@ -312,14 +312,15 @@ def forward_loss(net, batch: Batch, sphere: Hypersphere, lp: LossParams, eval_sp
     `eval_split`: split the unlabeled cells (eq. 9) by the eval-mode head's latents of the same q, the
     latents the centre and radius were estimated from, rather than by the training-mode ones.
     """
-    out = net(batch.features, batch.coords, batch.counts, batch.batch_size, lp.include_empty)
+    out = net(batch.features, batch.coords, batch.counts, batch.batch_size, lp.include_empty,
+              recon_where=batch.supervision >= 0)  # eq. 11 reads the positives only: reconstruct just those
     target = cell_values(batch.supervision, out.cells)  # (N,) G at the cells, -1 = unlabeled
     split = None
     if eval_split and net.training and sphere.ready:
         head = net.module.head if isinstance(net, torch.nn.parallel.DistributedDataParallel) else net.head
         split = eval_mode_distance(head, out.q, sphere.center)
     return out, gsat_loss(out.latent, out.tau, out.recon, out.q, target, out.occupied, sphere.center, sphere.radius, lp,
-                          split_distance=split)
+                          split_distance=split, recon_rows=out.recon_rows)
 
 
 @torch.no_grad()
@@ -338,7 +339,8 @@ def calibrate_batch_norm(net: GSATNet, loader: DataLoader, include_empty: bool, 
     net.train()
     for batch in loader:
         batch = batch.to(device, non_blocking=True)
-        net(batch.features, batch.coords, batch.counts, batch.batch_size, include_empty)
+        net(batch.features, batch.coords, batch.counts, batch.batch_size, include_empty,
+            recon_where=batch.supervision >= 0)  # as training runs the reconstruction branch
     for m, momentum in zip(bns, momenta, strict=True):
         m.momentum = momentum
         if info.world > 1:

@@ -56,6 +56,13 @@ def test_forward_selects_occupied_cells_or_all_cells():
     full = net(batch.features, batch.coords, batch.counts, batch.batch_size, include_empty=True)
     assert full.cells.shape == (batch.batch_size * batch.grid.nx * batch.grid.ny, 3)
     assert torch.equal(full.occupied, cell_values(batch.occupancy, full.cells))
+    # Reconstruct only where asked (training: the positives); the first two rows always (batch norm).
+    where = batch.supervision >= 0
+    part = net(batch.features, batch.coords, batch.counts, batch.batch_size, recon_where=where)
+    rows = cell_values(where, batch.coords)
+    rows[:2] = True
+    assert torch.equal(part.recon_rows, rows) and part.recon.shape == (int(rows.sum()), 32)
+    assert out.recon_rows is None
 
 
 def test_empty_cells_do_not_reach_the_head_bn_statistics():

@@ -18,9 +18,10 @@ class CellOutput(NamedTuple):
     q: torch.Tensor  # (N, D) neck features the head receives (not detached)
     latent: torch.Tensor  # (N, L) z, before any BN/ReLU
     tau: torch.Tensor  # (N,) predicted traversability in (0, 1)
-    recon: torch.Tensor  # (N, D) reconstruction of q
+    recon: torch.Tensor  # (K, D) reconstruction of q at the rows recon_rows (all N rows when it is None)
     cells: torch.Tensor  # (N, 3) int64 [b, ix, iy]
     occupied: torch.Tensor  # (N,) bool, the cell holds at least one point
+    recon_rows: torch.Tensor | None = None  # (N,) bool, the cells reconstructed; None = every cell
 
 
 class DenseMaps(NamedTuple):
@@ -96,8 +97,13 @@ class GSATNet(nn.Module):
         counts: torch.Tensor,
         batch_size: int,
         include_empty: bool = False,
+        recon_where: torch.Tensor | None = None,
     ) -> CellOutput:
-        """Training forward: the head runs on occupied cells (pillar order), or on all cells if include_empty."""
+        """Training forward: the head runs on occupied cells (pillar order), or on all cells if include_empty.
+
+        recon_where (B, nx, ny) bool: the cells whose reconstruction is wanted (training: the positives,
+        the only cells eq. 11 reads); None reconstructs every cell.
+        """
         q_map = self.feature_map(features, coords, counts, batch_size)  # (B, D, nx, ny)
         if include_empty:
             cells = all_cells(batch_size, self.nx, self.ny, features.device)  # (B*nx*ny, 3)
@@ -107,8 +113,12 @@ class GSATNet(nn.Module):
             cells = coords  # (P, 3): pillars are unique per cell
             occupied = torch.ones(len(cells), dtype=torch.bool, device=features.device)
         q = self.gather_cells(q_map, cells)  # (N, D)
-        z, tau, recon = self.head(q)
-        return CellOutput(q=q, latent=z, tau=tau, recon=recon, cells=cells, occupied=occupied)
+        rows = None
+        if recon_where is not None:
+            rows = recon_where[cells[:, 0], cells[:, 1], cells[:, 2]]  # (N,)
+            rows[:2] = True  # the branch's batch norm needs >= 2 rows in training (and NaNs on none); no sync
+        z, tau, recon = self.head(q, rows)
+        return CellOutput(q=q, latent=z, tau=tau, recon=recon, cells=cells, occupied=occupied, recon_rows=rows)
 
     def dense_maps(
         self,
