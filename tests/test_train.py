@@ -223,3 +223,20 @@ def test_two_process_ddp_on_gloo_matches_the_single_process_hypersphere(cache, t
     a, b = summary["initial_sphere"], single["initial_sphere"]
     np.testing.assert_allclose(a["center"], b["center"], rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(a["radius_raw"], b["radius_raw"], rtol=1e-5)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt")
+def test_retain_freed_memory_reuses_big_blocks_instead_of_faulting_them_in():
+    import resource
+
+    from gsat.train import retain_freed_memory
+
+    assert retain_freed_memory()
+    rows = (40 << 20) // 128  # a 40 MiB (rows, 32) float32 tensor: above glibc's default 32 MiB mmap limit
+    for _ in range(3):  # warm-up: the heap grows to hold the block
+        torch.ones(rows, 32).add_(1.0)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(5):
+        torch.ones(rows, 32).add_(1.0)
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+    assert faults < 5000  # fresh mmap pages: 10240 faults per allocation (51k measured without the setting)

@@ -157,6 +157,29 @@ def intra_op_threads(threads: int, workers: int, device: torch.device) -> int:
     return max(1, usable_cores() - data_workers(workers, device))
 
 
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3  # glibc mallopt parameters (malloc.h)
+
+
+def retain_freed_memory() -> bool:
+    """Keep freed blocks in the process heap (glibc): a big tensor then reuses memory instead of page-faulting.
+
+    By default glibc serves blocks over 32 MiB with fresh mmap pages and unmaps them when freed, so every
+    (B*nx*ny, 32) map of a 160 x 160 batch (39 MB) is faulted in anew: 13 ms per allocation against 1.5 ms
+    reused (measured here); about 8 % of a CPU training step. Process-wide; the heap then stays at its peak
+    (~1 GB for bench_train). True if applied (Linux with glibc), False elsewhere.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    limit = 2**31 - 1  # mallopt takes an int
+    return bool(mallopt(_M_MMAP_THRESHOLD, limit) and mallopt(_M_TRIM_THRESHOLD, limit)
+                and mallopt(_M_TOP_PAD, 64 << 20))
+
+
 @contextlib.contextmanager
 def compute_threads(threads: int, workers: int, device: torch.device):
     """Within the block: torch intra-op threads per `intra_op_threads` and single-threaded BLAS (restored after)."""
@@ -484,6 +507,8 @@ def train(
     if device is not None:
         cfg.train.device = device
     tc = cfg.train
+    if dev.type == "cpu":
+        retain_freed_memory()
     with compute_threads(tc.threads, tc.workers, dev):
         summary = train_loop(data, train_seqs, val_seqs, run, cfg, info, dev, ckpt, progress)
     if started_group:
