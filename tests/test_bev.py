@@ -125,6 +125,15 @@ def test_grid_crop_cuts_the_centre():
         big.crop(30, 12)
 
 
+def test_grid_crop_refuses_a_window_half_a_cell_off():
+    model = Grid.centered(12, 12, 0.15)  # 80 x 80 cells
+    with pytest.raises(ValueError, match="not aligned"):
+        model.crop(8, 8)  # 53 x 53: centred, its cells would straddle two of the model's
+    sub, sx, sy = model.crop(8.1, 8.1)  # 54 x 54: aligned
+    assert sub.shape == (54, 54) and sx == slice(13, 67)
+    assert model.x_min + sx.start * model.resolution == pytest.approx(sub.x_min)
+
+
 def test_cell_index_and_crop_boundaries():
     grid = Grid.centered(12, 12, 0.15)
     pts = np.array([

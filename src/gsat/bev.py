@@ -61,12 +61,21 @@ class Grid:
         return cx, cy
 
     def crop(self, length_x: float, length_y: float) -> tuple[Grid, slice, slice]:
-        """Centred sub-grid of the given size and the slices that cut it out of this grid's arrays."""
+        """Centred sub-grid of the given size and the slices that cut it out of this grid's arrays.
+
+        Raises ValueError when it does not fit, or when its cells do not coincide with this grid's (an odd
+        difference in cell count between two centred grids: the slices would be half a cell off).
+        """
         sub = Grid.centered(length_x, length_y, self.resolution)
-        ox = int(round((sub.x_min - self.x_min) / self.resolution))
-        oy = int(round((sub.y_min - self.y_min) / self.resolution))
+        fx = (sub.x_min - self.x_min) / self.resolution
+        fy = (sub.y_min - self.y_min) / self.resolution
+        ox, oy = int(round(fx)), int(round(fy))
         if ox < 0 or oy < 0 or ox + sub.nx > self.nx or oy + sub.ny > self.ny:
             raise ValueError(f"crop {length_x} x {length_y} m does not fit in grid {self}")
+        if abs(fx - ox) > 1e-6 or abs(fy - oy) > 1e-6:
+            raise ValueError(f"crop {length_x} x {length_y} m ({sub.nx} x {sub.ny} cells) is not aligned with the "
+                             f"cells of grid {self}: centred in it, its cells are offset by half a cell; choose "
+                             f"a size whose cell count differs from {self.nx} x {self.ny} by an even number")
         return sub, slice(ox, ox + sub.nx), slice(oy, oy + sub.ny)
 
 
