@@ -12,15 +12,20 @@ minutes (about 2 min per platform at 600 frames and 10 epochs on 2 CPU cores, si
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import time
 from pathlib import Path
 
 KEYS = ("precision", "recall", "f1", "auroc", "cells")
+# The mapping experiment's window (paper Sec. VI-A: 8 m x 8 m at 0.15 m), 54 cells so that it is aligned with
+# the 80-cell model grid (53 cells would sit half a cell off): the `platform_map` figures.
+MAP_WINDOW = 8.1  # [m]
 
 
 def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, overrides: list[str]) -> dict:
-    """Simulate, train, evaluate one platform; metrics of GSAT (semantic, platform) and DEM-Trav (semantic)."""
+    """Simulate, train, evaluate one platform: GSAT and DEM-Trav against the semantic labels and the platform
+    truth on the 12 m window (Sec. V-A), and against the platform truth on the 8 m mapping window (Sec. VI-A)."""
     from gsat.compare import evaluate_method
     from gsat.config import Config, apply_overrides
     from gsat.evaluate import evaluate
@@ -47,6 +52,14 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
         r = evaluate_method("dem-trav", data, ["02"], cfg, gt=gt, cache=run / "cache", preset=platform,
                             progress=False)
         res.update({f"dem-trav_{gt}_{k}": r[k] for k in KEYS if k in r})
+    window = [f"evaluation.length_x={MAP_WINDOW}", f"evaluation.length_y={MAP_WINDOW}"]
+    r = evaluate(run / "best.pt", data, ["02"], gt="platform", cache=run / "cache", progress=False,
+                 overrides=[*overrides, *window])
+    res.update({f"gsat_platform_map_{k}": r[k] for k in KEYS})
+    map_cfg = apply_overrides(copy.deepcopy(cfg), window)
+    r = evaluate_method("dem-trav", data, ["02"], map_cfg, gt="platform", cache=run / "cache", preset=platform,
+                        progress=False)
+    res.update({f"dem-trav_platform_map_{k}": r[k] for k in KEYS if k in r})
     return res
 
 

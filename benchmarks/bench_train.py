@@ -105,7 +105,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--frames", type=int, default=72, help="scans in the synthetic training sequence")
     ap.add_argument("--points", type=int, default=60_000, help="points per scan")
-    ap.add_argument("--epochs", type=int, default=2, help="timed epochs (after one warm-up epoch)")
+    ap.add_argument("--epochs", type=int, default=4, help="timed epochs (after a warm-up epoch)")
     ap.add_argument("--workers", type=int, default=None, help="DataLoader workers (default: train.workers)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: train.threads)")
     ap.add_argument("--json", help="also write the result here")

@@ -133,7 +133,8 @@ def data_workers(workers: int, device: torch.device | str | None = None) -> int:
     Measured on 2 cores, 160 x 160 grid, compact batches: the data path costs ~11 ms per sample and the
     model ~24 ms per sample on 2 threads, so loading in the main process with both cores computing
     trained at 29.5 samples/s, 1 worker + 1 thread at 25.3, 1 worker + 2 threads at 25.0 (the worker
-    and the OpenMP threads stall each other). With an accelerator or more cores, workers pay off.
+    and the OpenMP threads stall each other); re-measured with the faster step: 28.6-30.0 against 23.4-26.1
+    for 1 worker + 2 threads in alternating runs. With an accelerator or more cores, workers pay off.
     """
     if workers >= 0:
         return workers
