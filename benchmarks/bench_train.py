@@ -113,7 +113,7 @@ def main() -> None:
 
     from gsat.config import Config
     from gsat.data.dataset import set_blas_threads
-    from gsat.train import data_workers, intra_op_threads, read_metrics, train
+    from gsat.train import data_workers, intra_op_threads, read_metrics, retain_freed_memory, train
 
     cfg = Config()
     cfg.grid.length_x = cfg.grid.length_y = 24.0  # 160 x 160 cells at 0.15 m
@@ -127,6 +127,7 @@ def main() -> None:
         t0 = time.perf_counter()
         cache = build_cache(root, args.frames, args.points, cfg)
         prep_s = time.perf_counter() - t0
+        retain_freed_memory()  # as train() does on CPU, so that the stage and model timings match it
         default_threads, blas = torch.get_num_threads(), set_blas_threads(1)  # as train() runs them
         torch.set_num_threads(threads)
         stages = stage_times(cache, cfg, 24)
