@@ -11,6 +11,7 @@ import pytest
 from gsat.bev import (
     N_FEATURES,
     Grid,
+    GridAlignmentError,
     _sort_by_cell,
     crop_points,
     pillar_points,
@@ -127,7 +128,7 @@ def test_grid_crop_cuts_the_centre():
 
 def test_grid_crop_refuses_a_window_half_a_cell_off():
     model = Grid.centered(12, 12, 0.15)  # 80 x 80 cells
-    with pytest.raises(ValueError, match="not aligned"):
+    with pytest.raises(GridAlignmentError, match="not aligned"):
         model.crop(8, 8)  # 53 x 53: centred, its cells would straddle two of the model's
     sub, sx, sy = model.crop(8.1, 8.1)  # 54 x 54: aligned
     assert sub.shape == (54, 54) and sx == slice(13, 67)

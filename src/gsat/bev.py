@@ -15,6 +15,10 @@ _BLAS_ROWS = 12288  # rows per sgemm call: 7 * 12288 * 3 <= 65536 * 4, OpenBLAS'
 _SPREAD = np.array([[1, 0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 1, 0, 0], [0, 0, 1, 0, 0, 1, 0]], dtype=np.float32)
 
 
+class GridAlignmentError(ValueError):
+    """A window whose cells would not coincide with its grid's (see `Grid.crop`)."""
+
+
 @dataclass(frozen=True)
 class Grid:
     """Axis-aligned BEV grid; arrays are indexed [ix, iy], ix = floor((x - x_min) / resolution)."""
@@ -63,8 +67,8 @@ class Grid:
     def crop(self, length_x: float, length_y: float) -> tuple[Grid, slice, slice]:
         """Centred sub-grid of the given size and the slices that cut it out of this grid's arrays.
 
-        Raises ValueError when it does not fit, or when its cells do not coincide with this grid's (an odd
-        difference in cell count between two centred grids: the slices would be half a cell off).
+        Raises ValueError when it does not fit, and GridAlignmentError (a ValueError) when its cells do not
+        coincide with this grid's (an odd difference in cell count: the slices would be half a cell off).
         """
         sub = Grid.centered(length_x, length_y, self.resolution)
         fx = (sub.x_min - self.x_min) / self.resolution
@@ -73,9 +77,10 @@ class Grid:
         if ox < 0 or oy < 0 or ox + sub.nx > self.nx or oy + sub.ny > self.ny:
             raise ValueError(f"crop {length_x} x {length_y} m does not fit in grid {self}")
         if abs(fx - ox) > 1e-6 or abs(fy - oy) > 1e-6:
-            raise ValueError(f"crop {length_x} x {length_y} m ({sub.nx} x {sub.ny} cells) is not aligned with the "
-                             f"cells of grid {self}: centred in it, its cells are offset by half a cell; choose "
-                             f"a size whose cell count differs from {self.nx} x {self.ny} by an even number")
+            raise GridAlignmentError(
+                f"crop {length_x} x {length_y} m ({sub.nx} x {sub.ny} cells) is not aligned with the cells of grid "
+                f"{self}: centred in it, its cells are offset by half a cell; choose a size whose cell count "
+                f"differs from {self.nx} x {self.ny} by an even number")
         return sub, slice(ox, ox + sub.nx), slice(oy, oy + sub.ny)
 
 

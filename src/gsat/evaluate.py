@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gsat.bev import Grid
+from gsat.bev import Grid, GridAlignmentError
 from gsat.config import ConfigError
 from gsat.data.frame import DataError
 from gsat.data.ontology import ANOMALOUS, NORMAL, UNKNOWN, class_name
@@ -68,9 +68,9 @@ def eval_window(model_grid: Grid, length_x: float, length_y: float, resolution: 
                          f"{model_grid.resolution} m; set --set evaluation.resolution={model_grid.resolution}")
     try:
         sub, sx, sy = model_grid.crop(length_x, length_y)
-    except ValueError as err:
-        if "not aligned" in str(err):
-            raise ConfigError(f"evaluation.length_x/length_y: {err}") from None
+    except GridAlignmentError as err:
+        raise ConfigError(f"evaluation.length_x/length_y: {err}") from None
+    except ValueError:
         if strict:
             raise ConfigError(f"the evaluation window {length_x} x {length_y} m does not fit in the model's grid "
                              f"({model_grid.x_max - model_grid.x_min:g} x {model_grid.y_max - model_grid.y_min:g} m); "
