@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     elif a.data is None:
         ap.error("--data is needed with --checkpoint")
 
+    from gsat.bev import Grid
     from gsat.compare import gsat_window_predictor, make_baseline_predictor
     from gsat.config import Config
     from gsat.data.dataset import ensure_cache
@@ -51,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     from gsat.train import load_checkpoint
 
     cfg = Config()
-    window = make_window(cfg)
+    ev = cfg.evaluation
+    window = Grid.centered(ev.length_x, ev.length_y, ev.resolution)  # the evaluation window (12 m at 0.15 m)
     seqs = a.seqs.split(",")
     ckpt_cfg = load_checkpoint(a.checkpoint)["config"]
     cache = ensure_cache(a.data, seqs, a.data / ".gsat-cache", cfg, progress=False)
@@ -84,14 +86,6 @@ def default_run(out: Path) -> tuple[Path, Path]:
 
         run_platform(out, "wheeled", 600, 10, 0, [])
     return run / "last.pt", run / "cache"
-
-
-def make_window(cfg):
-    """The evaluation window (default 12 m x 12 m at 0.15 m) as a Grid."""
-    from gsat.bev import Grid
-
-    ev = cfg.evaluation
-    return Grid.centered(ev.length_x, ev.length_y, ev.resolution)
 
 
 if __name__ == "__main__":

@@ -83,8 +83,9 @@ def wall_probe(predictors: Mapping, scans: Iterable[np.ndarray], distances: list
         base = {name: p.predict(pts) for name, p in predictors.items()}
         for dist in distances:
             yaw = float(rng.uniform(-np.pi, np.pi))
+            ground = wall_ground(pts, dist)  # the same for every height of this wall
             for h in heights:
-                walled, cut = insert_wall(pts, dist, yaw, 0.0, h, width)
+                walled, cut = insert_wall(pts, dist, yaw, 0.0, h, width, ground_z=ground)
                 if not cut.any():
                     continue
                 for name, p in predictors.items():
