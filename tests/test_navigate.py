@@ -71,11 +71,57 @@ def test_short_truth_mission_in_a_small_world_succeeds_and_reports(tmp_path):
     assert (tmp_path / "nav.png").stat().st_size > 10_000
 
 
+def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world60):
+    from gsat.bev import Grid
+    from gsat.mapping import LocalMap
+    from gsat.navigate import MapAudit, audit_table
+    from gsat.sim.nav import TruthPredictor
+
+    world, model = world60
+    grid = Grid.centered(8.0, 8.0, 0.15)
+    truth = TruthPredictor(model, grid)
+
+    class AllFree:
+        name = "free"
+
+        def predict_at(self, points, pose):
+            lm = truth.predict_at(points, pose)
+            ones = np.where(lm.observed, 1.0, np.nan).astype(np.float32)
+            return LocalMap(grid, ones, 1 - ones, ones, lm.elevation, lm.observed)
+
+    trial = make_trials(world, model, 1, seed=0, params=TrialParams(approach_min=5.0, approach_max=7.0, margin=6.0))[0]
+    pose = np.eye(4)
+    pose[:2, 3] = trial.waypoints[len(trial.waypoints) // 2]  # in the low-bush patch, rigid obstacles around
+    pose[2, 3] = 0.75
+    yy, xx = np.meshgrid(np.arange(-3.9, 4.0, 0.05), np.arange(-3.9, 4.0, 0.05), indexing="ij")
+    points = np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1)  # one point in every local cell
+    a, b = MapAudit(truth, world, model, grid), MapAudit(AllFree(), world, model, grid)
+    for _ in range(2):
+        a.predict_at(points, pose)
+        b.predict_at(points, pose)
+    ta, tb = a.table(), b.table()
+    assert ta.keys() == tb.keys() and "low bush" in ta
+    blocked = sum(r["blocked"] for rows in ta.values() for r in rows.values())
+    free = sum(r["free"] for rows in ta.values() for r in rows.values())
+    assert blocked > 0 and free > 0
+    # Cells within 4 m of the sensor only, each scored once per scan.
+    assert blocked + free == 2 * int((np.hypot(*np.meshgrid(*grid.cell_centers(), indexing="ij")) < 4.0).sum())
+    for rows in ta.values():
+        for r in rows.values():
+            assert r["false_obstacle"] in (0.0, None) and r["missed"] in (0.0, None)
+    for rows in tb.values():
+        for r in rows.values():
+            assert r["false_obstacle"] in (0.0, None) and r["missed"] in (1.0, None)
+    text = audit_table({"truth": ta, "free": tb})
+    assert "| low bush | 0-2.5m |" in text and "1.00" in text
+
+
 def test_short_dem_trav_mission_runs_and_is_deterministic():
     kwargs = dict(world_seed=3, trials=1, overrides=SMALL, trial_params=SHORT, progress=False,
                   params=NavParams(time_limit=6.0))
-    a = navigate("dem-trav", **kwargs)
+    a = navigate("dem-trav", **kwargs, audit=True)
     b = navigate("dem-trav", **kwargs)
+    assert "dem-trav_map_audit" in a and "| slope | 0-2.5m |" in a["audit_table"] and "audit_table" not in b
     assert a["per_trial"][0]["steps"] == 60 or a["dem-trav_success"] == 1
     for key in ("steps", "path_length_m", "collisions", "reason"):
         assert a["per_trial"][0][key] == b["per_trial"][0][key]

@@ -367,9 +367,13 @@ def cmd_navigate(args) -> int:
             return 0
     result = navigate(method="all" if args.all else args.method, checkpoint=args.checkpoint,
                       lesta_checkpoint=args.lesta_checkpoint, world_seed=args.world_seed, trials=args.trials,
-                      json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set)
+                      json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set,
+                      audit=args.audit)
     print(result.get("table") or json.dumps({k: v for k, v in result.items() if not isinstance(v, list)},
                                             indent=2, default=str))
+    if "audit_table" in result:
+        print("\nLocal maps against the truth (single scans; false obstacles / missed obstacles):\n"
+              + result["audit_table"])
     return 0
 
 
@@ -602,6 +606,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json")
     p.add_argument("--png")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[])
+    p.add_argument("--audit", action="store_true",
+                   help="also score every local map against the truth, per terrain class and range: the share of "
+                        "free cells called obstacles and of blocked cells called free")
     g = p.add_argument_group("training the models first (--prepare; the protocol: hill world, 80/20 split)")
     g.add_argument("--prepare", action="store_true",
                    help="record the Husky's drives and train GSAT and LeSTA into --models (kept if already there), "

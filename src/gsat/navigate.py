@@ -27,7 +27,9 @@ Protocol
   costmap (threshold 0.5, unknown free) -> DWA towards the next local goal -> platform model; collisions
   against the truth, recovery, failure when recovery fails (see gsat.sim.nav).
 - Report per method: success N/trials, average collisions (over all trials), path length [m] and time [s]
-  (means over the successful trials; `_all` variants over every trial), failure reasons.
+  (means over the successful trials; `_all` variants over every trial), failure reasons; with `audit`
+  (`gsat navigate --audit`) also how each method's local maps err against the truth during its missions,
+  per terrain class and range band (`MapAudit`): free cells called obstacles, blocked cells called free.
 """
 
 from __future__ import annotations
@@ -291,6 +293,92 @@ def torch_threads(n: int):
         torch.set_num_threads(before)
 
 
+AUDIT_BANDS = (2.5, 4.0)  # [m] range bands of the map audit: the blind zone near the robot, the rest of its reach
+
+
+class MapAudit:
+    """A mapping method wrapped so that every local map it makes in a mission is scored against the truth.
+
+    Per terrain class of the world (`gsat.compare.terrain_classes`) and range band from the sensor
+    (`AUDIT_BANDS`: 0-2.5 m, 2.5-4 m), over the cells the map knows: how many free cells (the platform's
+    truth) it calls obstacles (traversability < threshold: false obstacles, which get a robot stuck) and
+    how many blocked cells it calls free (missed obstacles, which it drives into). Single scans, before
+    the rolling costmap fuses them.
+    """
+
+    def __init__(self, method, world, model: PlatformModel, grid: Grid, threshold: float = 0.5,
+                 bands: tuple[float, ...] = AUDIT_BANDS):
+        from gsat.compare import TERRAIN_CLASSES, terrain_classes
+
+        self.method, self.model, self.threshold, self.bands = method, model, float(threshold), tuple(bands)
+        self.name = getattr(method, "name", "method")
+        self.classes = terrain_classes(world.npz_arrays())  # (nx, ny) uint8 on the world grid
+        if self.classes.shape != model.blocked.shape:
+            raise ValueError(f"terrain classes {self.classes.shape} and platform truth {model.blocked.shape} differ")
+        self.class_names = ("other", *TERRAIN_CLASSES)
+        cx, cy = grid.cell_centers()
+        self.local = np.stack([a.ravel() for a in np.meshgrid(cx, cy, indexing="ij")], axis=1)  # (C, 2) [m]
+        edges = np.asarray((0.0, *self.bands))
+        self.band = np.digitize(np.hypot(*self.local.T), edges) - 1  # (C,) band index, len(bands) beyond
+        # counts (class, band, 4): free cells, free called obstacle, blocked cells, blocked called free
+        self.counts = np.zeros((len(self.class_names), len(self.bands), 4), np.int64)
+
+    def predict_at(self, points: np.ndarray, pose: np.ndarray):
+        """The method's local map of a levelled scan at pose (4, 4) world <- sensor, scored on the way."""
+        lm = self.method.predict_at(points, pose) if hasattr(self.method, "predict_at") else self.method.predict(points)
+        yaw = np.arctan2(pose[1, 0], pose[0, 0])
+        c, s = np.cos(yaw), np.sin(yaw)
+        lx, ly = self.local.T
+        xy = np.stack([pose[0, 3] + c * lx - s * ly, pose[1, 3] + s * lx + c * ly], axis=1)  # (C, 2) world [m]
+        ix, iy = nearest_cell(self.model.f.grid, xy)
+        trav = lm.traversability.ravel()
+        use = np.isfinite(trav) & (self.band < len(self.bands))
+        blocked, free_called = self.model.blocked[ix, iy][use], trav[use] >= self.threshold
+        key = self.classes[ix, iy][use].astype(np.int64) * len(self.bands) + self.band[use]  # (K,)
+        n = self.counts.shape[0] * self.counts.shape[1]
+        for j, mask in enumerate((~blocked, ~blocked & ~free_called, blocked, blocked & free_called)):
+            self.counts[..., j] += np.bincount(key[mask], minlength=n).reshape(self.counts.shape[:2])
+        return lm
+
+    def table(self) -> dict:
+        """{class: {band: {free, false_obstacle, blocked, missed}}}: cell counts and rates (None: no cells)."""
+        out = {}
+        labels = [f"{lo:g}-{hi:g}m" for lo, hi in zip((0.0, *self.bands[:-1]), self.bands, strict=True)]
+        for ci, name in enumerate(self.class_names):
+            rows = {}
+            for bi, label in enumerate(labels):
+                free, false_obs, blocked, missed = (int(v) for v in self.counts[ci, bi])
+                if free or blocked:
+                    rows[label] = {"free": free, "false_obstacle": round(false_obs / free, 3) if free else None,
+                                   "blocked": blocked, "missed": round(missed / blocked, 3) if blocked else None}
+            if rows:
+                out[name] = rows
+        return out
+
+
+def audit_table(audits: dict[str, dict]) -> str:
+    """Markdown: per terrain class, each method's false-obstacle / missed-obstacle rates per range band."""
+    names = list(audits)
+    classes = [c for c in ("road", "grass", "slope", "low bush", "high bush", "rock", "tree", "other")
+               if any(c in a for a in audits.values())]
+    bands = sorted({b for a in audits.values() for rows in a.values() for b in rows},
+                   key=lambda b: float(b.split("-")[0]))
+    head = "| class | band | " + " | ".join(f"{LABELS.get(n, n)} false obst. / missed" for n in names) + " |"
+    rows = [head, "|" + "---|" * (2 + len(names))]
+
+    def rate(v) -> str:
+        return "-" if v is None else f"{v:.2f}"
+
+    for c in classes:
+        for b in bands:
+            cells = [audits[n].get(c, {}).get(b) for n in names]
+            if all(x is None for x in cells):
+                continue
+            rows.append(f"| {c} | {b} | " + " | ".join(
+                "-" if x is None else f"{rate(x['false_obstacle'])} / {rate(x['missed'])}" for x in cells) + " |")
+    return "\n".join(rows)
+
+
 def summarise(results: list[TrialResult]) -> dict:
     """Success count, mean collisions, path length and time (successful trials and all), failure reasons."""
     n = len(results)
@@ -363,11 +451,14 @@ def navigate(
     trial_params: TrialParams | None = None,
     device: str = "cpu",
     progress: bool = True,
+    audit: bool = False,
 ) -> dict:
     """Run the navigation benchmark for one method or 'all' (Table III); returns (and writes) the results.
 
     `models` is a `prepare_nav_models` folder (checkpoints and the training world seed come from its
     nav_models.json unless given). Raises ValueError when `world_seed` is the training world's seed.
+    `audit`: also score every local map against the truth (`MapAudit`): `{method}_map_audit` and
+    `audit_table` in the results.
     """
     t_start = time.perf_counter()
     if models is not None and not (Path(models) / MANIFEST).is_file():
@@ -391,9 +482,14 @@ def navigate(
     sensor = sensor_model(params.lidar, params.columns)
     results: dict[str, list[TrialResult]] = {}
     per_trial = []
+    audits: dict[str, MapAudit] = {}
     with torch_threads(1):
         for name in names:
-            nav = Navigator(world, model, methods[name], params, caster, sensor)
+            mapper = methods[name]
+            if audit:
+                grid = Grid.centered(params.map_length, params.map_length, params.map_resolution)
+                mapper = audits[name] = MapAudit(mapper, world, model, grid, params.obstacle_threshold)
+            nav = Navigator(world, model, mapper, params, caster, sensor)
             bar = tqdm(trial_list, desc=f"navigate {name}", unit="trial",
                        disable=not (progress and sys.stderr.isatty()))
             results[name] = []
@@ -420,6 +516,10 @@ def navigate(
         out.update({f"{name}_{k}": v for k, v in s.items()})
     steps = sum(r["steps"] for r in per_trial)
     out["table"] = table_iii(summaries)
+    if audits:
+        tables = {name: a.table() for name, a in audits.items()}
+        out.update({f"{name}_map_audit": t for name, t in tables.items()})
+        out["audit_table"] = audit_table(tables)
     out["sim_steps"] = int(steps)
     out["wall_s"] = round(time.perf_counter() - t_start, 2)
     out["trial_specs"] = [{"trial": t.index, "start": [round(float(v), 3) for v in t.start],
