@@ -73,6 +73,7 @@ def test_short_truth_mission_in_a_small_world_succeeds_and_reports(tmp_path):
 
 def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world60):
     from gsat.bev import Grid
+    from gsat.compare import terrain_classes
     from gsat.mapping import LocalMap
     from gsat.navigate import MapAudit, audit_table
     from gsat.sim.nav import TruthPredictor
@@ -95,7 +96,8 @@ def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world
     pose[2, 3] = 0.75
     yy, xx = np.meshgrid(np.arange(-3.9, 4.0, 0.05), np.arange(-3.9, 4.0, 0.05), indexing="ij")
     points = np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1)  # one point in every local cell
-    a, b = MapAudit(truth, world, model, grid), MapAudit(AllFree(), world, model, grid)
+    classes = terrain_classes(world.npz_arrays())
+    a, b = MapAudit(truth, model, grid, classes), MapAudit(AllFree(), model, grid, classes)
     for _ in range(2):
         a.predict_at(points, pose)
         b.predict_at(points, pose)

@@ -52,7 +52,17 @@ from tqdm import tqdm
 from gsat.bev import Grid
 from gsat.sim.config import husky_defaults, sim_config
 from gsat.sim.lidar import Raycaster, sensor_model
-from gsat.sim.nav import Navigator, NavParams, Trial, TrialResult, TruthPredictor, in_collision
+from gsat.sim.nav import (
+    Navigator,
+    NavParams,
+    Trial,
+    TrialResult,
+    TruthPredictor,
+    in_collision,
+    local_cell_centres,
+    method_map,
+    world_cells,
+)
 from gsat.sim.platform import HIGH_BUSH_VEG, LOW_BUSH_VEG, PlatformModel
 from gsat.sim.route import Planner, shortest_path
 from gsat.sim.terrain import nearest_cell
@@ -306,18 +316,17 @@ class MapAudit:
     the rolling costmap fuses them.
     """
 
-    def __init__(self, method, world, model: PlatformModel, grid: Grid, threshold: float = 0.5,
+    def __init__(self, method, model: PlatformModel, grid: Grid, classes: np.ndarray, threshold: float = 0.5,
                  bands: tuple[float, ...] = AUDIT_BANDS):
-        from gsat.compare import TERRAIN_CLASSES, terrain_classes
+        from gsat.compare import TERRAIN_CLASSES
 
         self.method, self.model, self.threshold, self.bands = method, model, float(threshold), tuple(bands)
         self.name = getattr(method, "name", "method")
-        self.classes = terrain_classes(world.npz_arrays())  # (nx, ny) uint8 on the world grid
+        self.classes = classes  # (nx, ny) uint8 on the world grid: `terrain_classes(world.npz_arrays())`
         if self.classes.shape != model.blocked.shape:
             raise ValueError(f"terrain classes {self.classes.shape} and platform truth {model.blocked.shape} differ")
         self.class_names = ("other", *TERRAIN_CLASSES)
-        cx, cy = grid.cell_centers()
-        self.local = np.stack([a.ravel() for a in np.meshgrid(cx, cy, indexing="ij")], axis=1)  # (C, 2) [m]
+        self.local = local_cell_centres(grid)  # (C, 2) [m]
         edges = np.asarray((0.0, *self.bands))
         self.band = np.digitize(np.hypot(*self.local.T), edges) - 1  # (C,) band index, len(bands) beyond
         # counts (class, band, 4): free cells, free called obstacle, blocked cells, blocked called free
@@ -325,12 +334,8 @@ class MapAudit:
 
     def predict_at(self, points: np.ndarray, pose: np.ndarray):
         """The method's local map of a levelled scan at pose (4, 4) world <- sensor, scored on the way."""
-        lm = self.method.predict_at(points, pose) if hasattr(self.method, "predict_at") else self.method.predict(points)
-        yaw = np.arctan2(pose[1, 0], pose[0, 0])
-        c, s = np.cos(yaw), np.sin(yaw)
-        lx, ly = self.local.T
-        xy = np.stack([pose[0, 3] + c * lx - s * ly, pose[1, 3] + s * lx + c * ly], axis=1)  # (C, 2) world [m]
-        ix, iy = nearest_cell(self.model.f.grid, xy)
+        lm = method_map(self.method, points, pose)
+        ix, iy = world_cells(self.local, pose, self.model.f.grid)
         trav = lm.traversability.ravel()
         use = np.isfinite(trav) & (self.band < len(self.bands))
         blocked, free_called = self.model.blocked[ix, iy][use], trav[use] >= self.threshold
@@ -483,13 +488,16 @@ def navigate(
     results: dict[str, list[TrialResult]] = {}
     per_trial = []
     audits: dict[str, MapAudit] = {}
+    if audit:
+        from gsat.compare import terrain_classes
+
+        classes = terrain_classes(world.npz_arrays())
     with torch_threads(1):
         for name in names:
-            mapper = methods[name]
-            if audit:
-                grid = Grid.centered(params.map_length, params.map_length, params.map_resolution)
-                mapper = audits[name] = MapAudit(mapper, world, model, grid, params.obstacle_threshold)
-            nav = Navigator(world, model, mapper, params, caster, sensor)
+            nav = Navigator(world, model, methods[name], params, caster, sensor)
+            if audit:  # the Navigator maps through the audit
+                nav.method = audits[name] = MapAudit(nav.method, model, nav.local_grid, classes,
+                                                     params.obstacle_threshold)
             bar = tqdm(trial_list, desc=f"navigate {name}", unit="trial",
                        disable=not (progress and sys.stderr.isatty()))
             results[name] = []

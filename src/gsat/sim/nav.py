@@ -183,6 +183,28 @@ def contact_side(model: PlatformModel, x: float, y: float, yaw: float, scale: fl
     return float(lateral.mean())
 
 
+def local_cell_centres(grid: Grid) -> np.ndarray:
+    """Centres (C, 2) [m] of a local grid's cells in the levelled sensor frame, in ravel order."""
+    cx, cy = grid.cell_centers()
+    return np.stack([a.ravel() for a in np.meshgrid(cx, cy, indexing="ij")], axis=1)
+
+
+def world_cells(local_xy: np.ndarray, pose: np.ndarray, world: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """World raster cells (ix, iy) (C,) under local points (C, 2) [m] of a levelled scan at pose (4, 4)."""
+    yaw = np.arctan2(pose[1, 0], pose[0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    lx, ly = local_xy.T
+    xy = np.stack([pose[0, 3] + c * lx - s * ly, pose[1, 3] + s * lx + c * ly], axis=1)  # (C, 2) world [m]
+    return nearest_cell(world, xy)
+
+
+def method_map(method, points: np.ndarray, pose: np.ndarray) -> LocalMap:
+    """A mapping method's local map of a levelled scan taken at pose (`predict_at` when it has one)."""
+    if hasattr(method, "predict_at"):
+        return method.predict_at(points, pose)
+    return method.predict(points)
+
+
 class TruthPredictor:
     """Oracle method for tests and upper bounds: traversability 0 on the platform's blocked cells, else 1.
 
@@ -193,16 +215,12 @@ class TruthPredictor:
 
     def __init__(self, model: PlatformModel, grid: Grid):
         self.model, self.grid = model, grid
+        self.local = local_cell_centres(grid)  # (C, 2)
 
     def predict_at(self, points: np.ndarray, pose: np.ndarray) -> LocalMap:
         """Local map of a levelled scan (N, >=3) taken at pose (4, 4) world <- sensor."""
         elevation, observed = elevation_layer(points, self.grid)
-        cx, cy = self.grid.cell_centers()
-        lx, ly = (a.ravel() for a in np.meshgrid(cx, cy, indexing="ij"))
-        yaw = np.arctan2(pose[1, 0], pose[0, 0])
-        c, s = np.cos(yaw), np.sin(yaw)
-        xy = np.stack([pose[0, 3] + c * lx - s * ly, pose[1, 3] + s * lx + c * ly], axis=1)
-        ix, iy = nearest_cell(self.model.f.grid, xy)
+        ix, iy = world_cells(self.local, pose, self.model.f.grid)
         free = (~self.model.blocked[ix, iy]).reshape(self.grid.shape).astype(np.float32)
         trav = np.where(observed, free, np.nan).astype(np.float32)
         return LocalMap(self.grid, trav, 1.0 - trav, trav.copy(), elevation, observed)
@@ -342,9 +360,7 @@ class Navigator:
 
     def local_map(self, points: np.ndarray, pose: np.ndarray) -> LocalMap:
         """The method's local map of a levelled scan taken at pose."""
-        if hasattr(self.method, "predict_at"):
-            return self.method.predict_at(points, pose)
-        return self.method.predict(points)
+        return method_map(self.method, points, pose)
 
     def sense(self, pose0: np.ndarray, pose1: np.ndarray, rng: np.random.Generator, costmap: RollingCostmap,
               timing: dict) -> None:

@@ -84,12 +84,13 @@ def wall_probe(predictors: Mapping, scans: Iterable[np.ndarray], distances: list
         for dist in distances:
             yaw = float(rng.uniform(-np.pi, np.pi))
             ground = wall_ground(pts, dist)  # the same for every height of this wall
+            cells = {name: wall_cells(p.grid, dist, yaw, width) for name, p in predictors.items()}
             for h in heights:
                 walled, cut = insert_wall(pts, dist, yaw, 0.0, h, width, ground_z=ground)
                 if not cut.any():
                     continue
                 for name, p in predictors.items():
-                    ix, iy = wall_cells(p.grid, dist, yaw, width)
+                    ix, iy = cells[name]
                     m0, m1 = base[name], p.predict(walled)
                     seen = m1.observed[ix, iy] & m0.observed[ix, iy]  # (C,) cells both predictions hold
                     row = counts.setdefault(name, {}).setdefault(f"{dist:g}m_{h:g}m", np.zeros(5))
