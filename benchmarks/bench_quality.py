@@ -3,7 +3,8 @@
 Simulates `--frames` scans per route for each platform (world seed 7, route seeds 100-102), trains GSAT
 with the default configuration for `--epochs` (best.pt by validation F1 on the third route, as the paper
 selects its model on the evaluation set), then scores best.pt against the semantic labels and the
-platform's ground truth, and DEM-Trav (platform preset) against both on the same cells. Not a timed test: it takes
+platform's ground truth (and last.pt against the platform truth, as the demo's maps use it), and DEM-Trav
+(platform preset) against both on the same cells. Not a timed test: it takes
 minutes (about 2 min per platform at 600 frames and 10 epochs on 2 CPU cores, simulation excluded).
 
     python benchmarks/bench_quality.py --out /tmp/quality --json quality.json
@@ -56,6 +57,12 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
     r = evaluate(run / "best.pt", data, ["02"], gt="platform", cache=run / "cache", progress=False,
                  overrides=[*overrides, *window])
     res.update({f"gsat_platform_map_{k}": r[k] for k in KEYS})
+    # last.pt's tau head against the platform truth, as the demo and `gsat map` use it (it keeps learning
+    # after the epoch that semantic F1 picks, which calls the legged platform's low bushes anomalous)
+    for key, extra in (("platform", []), ("platform_map", window)):
+        r = evaluate(run / "last.pt", data, ["02"], gt="platform", cache=run / "cache", progress=False,
+                     overrides=[*overrides, *extra])
+        res.update({f"gsat_last_{key}_{k}": r[k] for k in KEYS})
     map_cfg = apply_overrides(copy.deepcopy(cfg), window)
     r = evaluate_method("dem-trav", data, ["02"], map_cfg, gt="platform", cache=run / "cache", preset=platform,
                         progress=False)

@@ -91,7 +91,7 @@ def model_step_time(cache: Path, cfg, steps: int) -> dict:
     times = []
     for _ in range(steps + 2):
         t0 = time.perf_counter()
-        _, lb = forward_loss(net, batch, sphere, lp)
+        _, lb = forward_loss(net, batch, sphere, lp, cfg.hypersphere.eval_split, cfg.hypersphere.eval_split_backbone)
         opt.zero_grad(set_to_none=True)
         lb.total.backward()
         opt.step()
@@ -108,15 +108,17 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=4, help="timed epochs (after a warm-up epoch)")
     ap.add_argument("--workers", type=int, default=None, help="DataLoader workers (default: train.workers)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: train.threads)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="config override")
     ap.add_argument("--json", help="also write the result here")
     args = ap.parse_args()
 
-    from gsat.config import Config
+    from gsat.config import Config, apply_overrides
     from gsat.data.dataset import set_blas_threads
     from gsat.train import data_workers, intra_op_threads, read_metrics, retain_freed_memory, train
 
     cfg = Config()
     cfg.grid.length_x = cfg.grid.length_y = 24.0  # 160 x 160 cells at 0.15 m
+    apply_overrides(cfg, args.set)
     if args.workers is not None:
         cfg.train.workers = args.workers
     if args.threads is not None:

@@ -183,6 +183,40 @@ def test_eval_split_uses_the_eval_mode_latents_of_the_training_forward(cache, tm
     assert net.head.encoder[0][0].weight.grad is not None
 
 
+def test_eval_split_backbone_splits_by_the_network_as_it_maps(cache, tmp_path):
+    import copy
+
+    from gsat.train import eval_mode_distance
+
+    cfg = tiny_cfg()
+    train(cache, ["00"], [], tmp_path / "run", cfg, device="cpu", epochs=1, progress=False)
+    net, sphere = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))
+    grid = model_grid(cfg)
+    batch = next(iter(make_loader(SampleDataset(cache, ["00"], sample_params(cfg, grid, train=False, labels=False)),
+                                  range(8), 8, 0, torch.device("cpu"))))
+    lp = loss_params(cfg.loss)
+    twin = copy.deepcopy(net).train()
+    net.train()
+    torch.manual_seed(0)
+    out, lb = forward_loss(net, batch, sphere, lp, eval_split=True, eval_backbone=True)
+    assert all(m.training for m in net.modules())  # every module's mode restored
+    torch.manual_seed(0)
+    out_head, lb_head = forward_loss(twin, batch, sphere, lp, eval_split=True)
+    for a, b in zip(net.buffers(), twin.buffers(), strict=True):  # the extra forward leaves the BN statistics
+        assert torch.equal(a, b)
+    reference = copy.deepcopy(net).eval()  # the whole network in eval mode, as `gsat map` runs it
+    with torch.no_grad():
+        q = reference.gather_cells(reference.feature_map(batch.features, batch.coords, batch.counts,
+                                                         batch.batch_size), out.cells)
+    d_map = eval_mode_distance(reference.head, q, sphere.center)
+    unlabeled = (cell_values(batch.supervision, out.cells) < 0) & out.occupied
+    assert lb.n_normal == int((unlabeled & (d_map <= sphere.radius)).sum())
+    assert lb.n_normal + lb.n_anom == int(unlabeled.sum())
+    assert lb_head.n_normal != lb.n_normal  # the training-mode backbone (batch statistics) splits differently
+    lb.total.backward()
+    assert all(p.grad is not None for p in net.backbone.parameters())  # the losses train the backbone
+
+
 def test_resume_without_checkpoint_starts_afresh_and_bad_checkpoints_are_named(cache, tmp_path):
     run = tmp_path / "fresh"
     summary = train(cache, ["00"], [], run, tiny_cfg(), device="cpu", epochs=1, resume=True, progress=False)

@@ -92,6 +92,9 @@ class HypersphereConfig:
     # split the unlabeled cells (eq. 9) in training by the eval-mode head's latents, in which o and r were
     # estimated (training-mode latents lie several r further out: BN batch statistics, dropout; see README)
     eval_split: bool = True
+    # ... and by the eval-mode backbone's q of the same batch (one more forward without grad): with the
+    # training-mode backbone (batch statistics) the split drifted from the eval-mode sphere over the epochs
+    eval_split_backbone: bool = True
 
 
 @dataclass

@@ -330,19 +330,35 @@ def eval_mode_distance(head, q: torch.Tensor, center: torch.Tensor) -> torch.Ten
     return latent_distance(z.float(), center)
 
 
-def forward_loss(net, batch: Batch, sphere: Hypersphere, lp: LossParams, eval_split: bool = False):
+@torch.no_grad()
+def eval_mode_features(net: GSATNet, batch: Batch, cells: torch.Tensor) -> torch.Tensor:
+    """q (N, D) at cells (N, 3) from the backbone in eval mode (BN running statistics), every module's mode restored."""
+    modes = [(m, m.training) for m in net.modules()]
+    net.eval()
+    try:
+        q_map = net.feature_map(batch.features, batch.coords, batch.counts, batch.batch_size)  # (B, D, nx, ny)
+        return net.gather_cells(q_map, cells)
+    finally:
+        for m, mode in modes:
+            m.training = mode
+
+
+def forward_loss(net, batch: Batch, sphere: Hypersphere, lp: LossParams, eval_split: bool = False,
+                 eval_backbone: bool = False):
     """One forward pass and the joint loss: collate -> net -> G at the head's cells -> gsat_loss.
 
     `eval_split`: split the unlabeled cells (eq. 9) by the eval-mode head's latents of the same q, the
-    latents the centre and radius were estimated from, rather than by the training-mode ones.
+    latents the centre and radius were estimated from, rather than by the training-mode ones;
+    `eval_backbone`: and of the eval-mode backbone's q of the same batch, i.e. by the network as it maps.
     """
     out = net(batch.features, batch.coords, batch.counts, batch.batch_size, lp.include_empty,
               recon_where=batch.supervision >= 0)  # eq. 11 reads the positives only: reconstruct just those
     target = cell_values(batch.supervision, out.cells)  # (N,) G at the cells, -1 = unlabeled
     split = None
     if eval_split and net.training and sphere.ready:
-        head = net.module.head if isinstance(net, torch.nn.parallel.DistributedDataParallel) else net.head
-        split = eval_mode_distance(head, out.q, sphere.center)
+        inner = net.module if isinstance(net, torch.nn.parallel.DistributedDataParallel) else net
+        q = eval_mode_features(inner, batch, out.cells) if eval_backbone else out.q
+        split = eval_mode_distance(inner.head, q, sphere.center)
     return out, gsat_loss(out.latent, out.tau, out.recon, out.q, target, out.occupied, sphere.center, sphere.radius, lp,
                           split_distance=split, recon_rows=out.recon_rows)
 
@@ -407,7 +423,7 @@ def hypersphere_pass(net: GSATNet, loader: DataLoader, sphere: Hypersphere, epoc
 
 
 def train_epoch(net, loader: DataLoader, optimizer, scaler, sphere: Hypersphere, lp: LossParams, device, amp: bool,
-                bar_desc: str, progress: bool, eval_split: bool = False) -> dict:
+                bar_desc: str, progress: bool, eval_split: bool = False, eval_backbone: bool = False) -> dict:
     """One pass over the augmented training set; mean loss terms (per batch) and set sizes (summed)."""
     from tqdm import tqdm
 
@@ -418,7 +434,7 @@ def train_epoch(net, loader: DataLoader, optimizer, scaler, sphere: Hypersphere,
     for batch in bar:
         batch = batch.to(device, non_blocking=True)
         with torch.autocast(device.type, dtype=torch.float16, enabled=amp):
-            _, lb = forward_loss(net, batch, sphere, lp, eval_split)
+            _, lb = forward_loss(net, batch, sphere, lp, eval_split, eval_backbone)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(lb.total).backward()
         scaler.step(optimizer)
@@ -618,7 +634,8 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         torch.manual_seed(epoch_seed(tc.seed, epoch, info.rank))  # dropout stream of this epoch and rank
         sampler.set_epoch(epoch)
         sums = train_epoch(model, train_loader, optimizer, scaler, sphere, lp, dev, amp,
-                           f"epoch {epoch + 1}/{tc.epochs}", progress and info.main, cfg.hypersphere.eval_split)
+                           f"epoch {epoch + 1}/{tc.epochs}", progress and info.main, cfg.hypersphere.eval_split,
+                           cfg.hypersphere.eval_split_backbone)
         keys = list(sums)
         sums = dict(zip(keys, all_sum([float(sums[k]) for k in keys], info, dev), strict=True))
         t2 = time.perf_counter()
