@@ -330,19 +330,6 @@ def eval_mode_distance(head, q: torch.Tensor, center: torch.Tensor) -> torch.Ten
     return latent_distance(z.float(), center)
 
 
-@torch.no_grad()
-def eval_mode_features(net: GSATNet, batch: Batch, cells: torch.Tensor) -> torch.Tensor:
-    """q (N, D) at cells (N, 3) from the backbone in eval mode (BN running statistics), every module's mode restored."""
-    modes = [(m, m.training) for m in net.modules()]
-    net.eval()
-    try:
-        q_map = net.feature_map(batch.features, batch.coords, batch.counts, batch.batch_size)  # (B, D, nx, ny)
-        return net.gather_cells(q_map, cells)
-    finally:
-        for m, mode in modes:
-            m.training = mode
-
-
 def forward_loss(net, batch: Batch, sphere: Hypersphere, lp: LossParams, eval_split: bool = False,
                  eval_backbone: bool = False):
     """One forward pass and the joint loss: collate -> net -> G at the head's cells -> gsat_loss.
@@ -351,14 +338,15 @@ def forward_loss(net, batch: Batch, sphere: Hypersphere, lp: LossParams, eval_sp
     latents the centre and radius were estimated from, rather than by the training-mode ones;
     `eval_backbone`: and of the eval-mode backbone's q of the same batch, i.e. by the network as it maps.
     """
+    split_eval = eval_split and net.training and sphere.ready
     out = net(batch.features, batch.coords, batch.counts, batch.batch_size, lp.include_empty,
-              recon_where=batch.supervision >= 0)  # eq. 11 reads the positives only: reconstruct just those
+              recon_where=batch.supervision >= 0,  # eq. 11 reads the positives only: reconstruct just those
+              eval_features=split_eval and eval_backbone)
     target = cell_values(batch.supervision, out.cells)  # (N,) G at the cells, -1 = unlabeled
     split = None
-    if eval_split and net.training and sphere.ready:
-        inner = net.module if isinstance(net, torch.nn.parallel.DistributedDataParallel) else net
-        q = eval_mode_features(inner, batch, out.cells) if eval_backbone else out.q
-        split = eval_mode_distance(inner.head, q, sphere.center)
+    if split_eval:
+        head = net.module.head if isinstance(net, torch.nn.parallel.DistributedDataParallel) else net.head
+        split = eval_mode_distance(head, out.q if out.q_eval is None else out.q_eval, sphere.center)
     return out, gsat_loss(out.latent, out.tau, out.recon, out.q, target, out.occupied, sphere.center, sphere.radius, lp,
                           split_distance=split, recon_rows=out.recon_rows)
 

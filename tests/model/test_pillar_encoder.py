@@ -92,3 +92,21 @@ def test_max_before_batch_norm_equals_batch_norm_on_every_point(train):
         torch.testing.assert_close(pa.grad, pb.grad, atol=2e-4, rtol=1e-3)
     for name in ("running_mean", "running_var", "num_batches_tracked"):
         torch.testing.assert_close(getattr(enc.bn, name), getattr(ref.bn, name), atol=1e-5, rtol=1e-4)
+
+
+def test_with_eval_gives_the_training_output_and_what_eval_mode_gives_after_the_update():
+    torch.manual_seed(1)
+    enc = PillarEncoder(7, 16)
+    with torch.no_grad():
+        enc.bn.weight.uniform_(-1.5, 1.5)  # both signs of the scale
+        enc.bn.running_var.uniform_(0.5, 2.0)
+    features, counts = _pillars(p=60)
+    twin = PillarEncoder(7, 16)
+    twin.load_state_dict(enc.state_dict())
+    enc.train(), twin.train()
+    out, out_eval = enc(features, counts, with_eval=True)
+    torch.testing.assert_close(out, twin(features, counts))  # the training output (and update) is unchanged
+    assert not out_eval.requires_grad and out.requires_grad
+    twin.eval()  # running statistics as this step left them
+    torch.testing.assert_close(out_eval, twin(features, counts), atol=1e-6, rtol=1e-5)
+    assert not torch.allclose(out_eval, out)  # batch and running statistics differ

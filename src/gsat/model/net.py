@@ -22,6 +22,7 @@ class CellOutput(NamedTuple):
     cells: torch.Tensor  # (N, 3) int64 [b, ix, iy]
     occupied: torch.Tensor  # (N,) bool, the cell holds at least one point
     recon_rows: torch.Tensor | None = None  # (N,) bool, the cells reconstructed; None = every cell
+    q_eval: torch.Tensor | None = None  # (N, D) detached q of the network in eval mode (forward(eval_features=True))
 
 
 class DenseMaps(NamedTuple):
@@ -98,13 +99,23 @@ class GSATNet(nn.Module):
         batch_size: int,
         include_empty: bool = False,
         recon_where: torch.Tensor | None = None,
+        eval_features: bool = False,
     ) -> CellOutput:
         """Training forward: the head runs on occupied cells (pillar order), or on all cells if include_empty.
 
         recon_where (B, nx, ny) bool: the cells whose reconstruction is wanted (training: the positives,
-        the only cells eq. 11 reads); None reconstructs every cell.
+        the only cells eq. 11 reads); None reconstructs every cell. eval_features: also `q_eval`, the q
+        of the same cells from the network in eval mode (BN running statistics), without grad; the
+        pillar encoder's max over the points is shared, the backbone and neck run once more.
         """
-        q_map = self.feature_map(features, coords, counts, batch_size)  # (B, D, nx, ny)
+        q_eval_map = None
+        if eval_features:
+            pillar, pillar_eval = self.pillar_encoder(features, counts, with_eval=True)  # (P, C) each
+            canvas = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny)
+            q_map = self.neck(self.backbone(canvas), self.nx, self.ny)  # (B, D, nx, ny)
+            q_eval_map = self.eval_neck_features(scatter_to_canvas(pillar_eval, coords, batch_size, self.nx, self.ny))
+        else:
+            q_map = self.feature_map(features, coords, counts, batch_size)  # (B, D, nx, ny)
         if include_empty:
             cells = all_cells(batch_size, self.nx, self.ny, features.device)  # (B*nx*ny, 3)
             occupied = torch.zeros(len(cells), dtype=torch.bool, device=features.device)
@@ -118,7 +129,21 @@ class GSATNet(nn.Module):
             rows = recon_where[cells[:, 0], cells[:, 1], cells[:, 2]]  # (N,)
             rows[:2] = True  # the branch's batch norm needs >= 2 rows in training (and NaNs on none); no sync
         z, tau, recon = self.head(q, rows)
-        return CellOutput(q=q, latent=z, tau=tau, recon=recon, cells=cells, occupied=occupied, recon_rows=rows)
+        q_eval = None if q_eval_map is None else self.gather_cells(q_eval_map, cells)  # (N, D)
+        return CellOutput(q=q, latent=z, tau=tau, recon=recon, cells=cells, occupied=occupied, recon_rows=rows,
+                          q_eval=q_eval)
+
+    @torch.inference_mode()
+    def eval_neck_features(self, canvas: torch.Tensor) -> torch.Tensor:
+        """q (B, D, nx, ny) of the backbone and neck in eval mode from a canvas (B, C, nx, ny); modes restored."""
+        modes = [(m, m.training) for m in (*self.backbone.modules(), *self.neck.modules())]
+        self.backbone.eval()
+        self.neck.eval()
+        try:
+            return self.neck(self.backbone(canvas), self.nx, self.ny)
+        finally:
+            for m, mode in modes:
+                m.training = mode
 
     def dense_maps(
         self,

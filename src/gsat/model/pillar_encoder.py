@@ -32,18 +32,21 @@ class PillarEncoder(nn.Module):
         self.bn = nn.BatchNorm1d(channels)
         self.channels = channels
 
-    def forward(self, features: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    def forward(self, features: torch.Tensor, counts: torch.Tensor, with_eval: bool = False):
         """Pillar features (P, C) from counts (P,) >= 1 and points: padded (P, M, 7), real points first, or the
-        real points alone (K, 7), pillar-major (a training batch from `PillarPoints`, no padding to strip)."""
+        real points alone (K, 7), pillar-major (a training batch from `PillarPoints`, no padding to strip).
+
+        with_eval: also return the eval-mode features (P, C), detached (see `encode_points`).
+        """
         if exporting():
             return self.forward_dense(features, counts)
         if features.dim() == 2:
             real = features  # (K, 7)
         else:
             real = features[point_mask(counts, features.shape[1])]  # (K, 7), pillar-major, contiguous
-        return self.encode_points(real, counts)
+        return self.encode_points(real, counts, with_eval)
 
-    def encode_points(self, real: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    def encode_points(self, real: torch.Tensor, counts: torch.Tensor, with_eval: bool = False):
         """max over each pillar's points of ReLU(BN(W x)), from real points (K, 7) and counts (P,): (P, C).
 
         BN + ReLU is a monotone map per channel (increasing where the BN scale gamma / sigma >= 0,
@@ -52,6 +55,10 @@ class PillarEncoder(nn.Module):
         statistics over the points come from the 7 x 7 moments of x (mean W m, variance diag(W S W^T)),
         with BatchNorm1d's running-statistics update. Same values and gradients as BN on every point,
         cheaper forward + backward (BN on ~700k points x 16 was a fifth of a training step).
+
+        with_eval: also return, detached, what eval mode (running statistics, as updated by this call)
+        gives the same points. The sign of the BN scale is the sign of gamma in either mode, so both
+        share the max over the points and eval mode costs one affine map + ReLU on the P pillars.
         """
         bn = self.bn
         w = self.linear.weight.float()  # (C, 7)
@@ -72,7 +79,16 @@ class PillarEncoder(nn.Module):
         sign = torch.where(scale >= 0, 1.0, -1.0).detach()  # (C,): max of W x, or of -W x where scale < 0
         t = real.float() @ (w * sign[:, None]).T  # (K, C) sign * W x; float32 for the reduction under autocast
         best = torch.segment_reduce(t, "max", lengths=counts, unsafe=True)  # (P, C)
-        return torch.relu(best * (scale * sign) + shift)  # (P, C); scale * sign = |scale|
+        out = torch.relu(best * (scale * sign) + shift)  # (P, C); scale * sign = |scale|
+        if not with_eval:
+            return out
+        if bn.running_mean is None:  # no running statistics: eval mode normalises by the batch too
+            return out, out.detach()
+        with torch.no_grad():
+            scale_e = bn.weight.float() / torch.sqrt(bn.running_var.float() + bn.eps)  # (C,), same sign as scale
+            shift_e = bn.bias.float() - bn.running_mean.float() * scale_e
+            out_eval = torch.relu(best.detach() * (scale_e * sign) + shift_e)  # (P, C)
+        return out, out_eval
 
     @torch.no_grad()
     def _update_running_stats(self, mean: torch.Tensor, var: torch.Tensor, n: int) -> None:
