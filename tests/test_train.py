@@ -160,17 +160,22 @@ def test_device_errors_are_clear():
             resolve_device("cuda:0")
 
 
-def test_eval_split_uses_the_eval_mode_latents_of_the_training_forward(cache, tmp_path):
-    from gsat.train import eval_mode_distance
-
+def _one_epoch_model_and_batch(cache, tmp_path):
+    """A 1-epoch tiny model, its hypersphere, the loss parameters and a batch of 8 non-augmented samples."""
     cfg = tiny_cfg()
     train(cache, ["00"], [], tmp_path / "run", cfg, device="cpu", epochs=1, progress=False)
     net, sphere = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))
     grid = model_grid(cfg)
     batch = next(iter(make_loader(SampleDataset(cache, ["00"], sample_params(cfg, grid, train=False, labels=False)),
                                   range(8), 8, 0, torch.device("cpu"))))
+    return net, sphere, loss_params(cfg.loss), batch
+
+
+def test_eval_split_uses_the_eval_mode_latents_of_the_training_forward(cache, tmp_path):
+    from gsat.train import eval_mode_distance
+
+    net, sphere, lp, batch = _one_epoch_model_and_batch(cache, tmp_path)
     net.train()
-    lp = loss_params(cfg.loss)
     torch.manual_seed(0)
     out, lb = forward_loss(net, batch, sphere, lp, eval_split=True)
     assert net.head.training and all(m.training for m in net.head.modules())  # mode restored
@@ -188,13 +193,7 @@ def test_eval_split_backbone_splits_by_the_network_as_it_maps(cache, tmp_path):
 
     from gsat.train import eval_mode_distance
 
-    cfg = tiny_cfg()
-    train(cache, ["00"], [], tmp_path / "run", cfg, device="cpu", epochs=1, progress=False)
-    net, sphere = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))
-    grid = model_grid(cfg)
-    batch = next(iter(make_loader(SampleDataset(cache, ["00"], sample_params(cfg, grid, train=False, labels=False)),
-                                  range(8), 8, 0, torch.device("cpu"))))
-    lp = loss_params(cfg.loss)
+    net, sphere, lp, batch = _one_epoch_model_and_batch(cache, tmp_path)
     twin = copy.deepcopy(net).train()
     net.train()
     torch.manual_seed(0)
