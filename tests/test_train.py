@@ -273,3 +273,34 @@ def test_retain_freed_memory_reuses_big_blocks_instead_of_faulting_them_in():
         torch.ones(rows, 32).add_(1.0)
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
     assert faults < 5000  # fresh mmap pages: 10240 faults per allocation (51k measured without the setting)
+
+
+def test_frozen_bn_trains_the_features_on_running_statistics_recalibrated_before_each_estimate(cache, tmp_path):
+    import copy
+
+    from gsat.train import calibrate_batch_norm, train_epoch
+
+    cfg = tiny_cfg(frozen_bn=True)
+    train(cache, ["00"], [], tmp_path / "run", cfg, device="cpu", epochs=2, progress=False)
+    net, sphere = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))
+    grid = model_grid(cfg)
+    plain_set = SampleDataset(cache, ["00"], sample_params(cfg, grid, train=False, labels=False))
+    plain = make_loader(plain_set, range(len(plain_set)), 4, 0, torch.device("cpu"))
+    again = copy.deepcopy(net)
+    calibrate_batch_norm(again, plain, False, torch.device("cpu"), DistInfo())
+    for part in ("pillar_encoder", "backbone", "neck"):  # the checkpoint holds calibrated statistics (no dropout
+        for a, b in zip(getattr(net, part).buffers(), getattr(again, part).buffers(), strict=True):  # upstream)
+            torch.testing.assert_close(a.float(), b.float())
+    features = [m for part in (net.pillar_encoder, net.backbone, net.neck) for m in part.modules()
+                if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    before = [m.running_mean.clone() for m in features]
+    head_before = net.head.latent_bn.running_mean.clone() if net.head.latent_bn is not None else None
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    scaler = torch.amp.GradScaler("cuda", enabled=False)
+    train_epoch(net, plain, opt, scaler, sphere, loss_params(cfg.loss), torch.device("cpu"), False, "t", False,
+                eval_split=True, frozen_bn=True)
+    for m, b in zip(features, before, strict=True):  # the feature BN statistics stay put while training
+        assert torch.equal(m.running_mean, b)
+    assert net.backbone.layers[0][0].weight.grad is not None  # ... while the weights learn
+    if head_before is not None:  # the head still normalises by its batches
+        assert not torch.equal(net.head.latent_bn.running_mean, head_before)

@@ -124,6 +124,10 @@ class TrainConfig:
     workers: int = -1  # DataLoader workers per loader (-1 = auto: 0 on a <= 2-core CPU run, else half the cores)
     threads: int = 0  # torch intra-op threads of training (0 = auto: on CPU the cores the workers leave free)
     amp: bool = True  # used on CUDA only
+    # pillar encoder, backbone and neck normalise by their running statistics in training too (frozen BN),
+    # recalibrated by one pass over the non-augmented training set before every hypersphere estimate: the
+    # training forward is the network as it maps, and the eval-mode split needs no second backbone pass
+    frozen_bn: bool = False
     device: str = "auto"  # auto | cpu | cuda | cuda:N
 
 

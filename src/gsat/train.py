@@ -410,12 +410,22 @@ def hypersphere_pass(net: GSATNet, loader: DataLoader, sphere: Hypersphere, epoc
     return new_center
 
 
+def freeze_feature_bn(net) -> None:
+    """Put the pillar encoder, backbone and neck in eval mode (BN running statistics, `train.frozen_bn`)."""
+    inner = net.module if isinstance(net, torch.nn.parallel.DistributedDataParallel) else net
+    for part in (inner.pillar_encoder, inner.backbone, inner.neck):
+        part.eval()
+
+
 def train_epoch(net, loader: DataLoader, optimizer, scaler, sphere: Hypersphere, lp: LossParams, device, amp: bool,
-                bar_desc: str, progress: bool, eval_split: bool = False, eval_backbone: bool = False) -> dict:
+                bar_desc: str, progress: bool, eval_split: bool = False, eval_backbone: bool = False,
+                frozen_bn: bool = False) -> dict:
     """One pass over the augmented training set; mean loss terms (per batch) and set sizes (summed)."""
     from tqdm import tqdm
 
     net.train()
+    if frozen_bn:
+        freeze_feature_bn(net)
     sums = dict.fromkeys(TERMS, 0.0) | {"n_pos": 0, "n_normal": 0, "n_anom": 0, "n_unlabeled": 0, "batches": 0,
                                          "samples": 0}
     bar = tqdm(loader, desc=bar_desc, unit="batch", leave=False, disable=None if progress else True)
@@ -596,6 +606,8 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
     completed = start
     def sphere_update(epoch: int) -> tuple[bool, float]:
         """Centre (when due for `epoch`) and radius from the current weights, then the unit-radius rescale."""
+        if tc.frozen_bn and epoch > 0:  # running statistics of the weights the next epoch starts from
+            calibrate_batch_norm(net, plain_loader, lp.include_empty, dev, info)
         center_updated = hypersphere_pass(net, plain_loader, sphere, epoch, lp.include_empty, dev, info)
         radius_raw = float(sphere.radius)  # in the latent's units before the rescale
         if cfg.hypersphere.unit_radius:
@@ -623,7 +635,7 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         sampler.set_epoch(epoch)
         sums = train_epoch(model, train_loader, optimizer, scaler, sphere, lp, dev, amp,
                            f"epoch {epoch + 1}/{tc.epochs}", progress and info.main, cfg.hypersphere.eval_split,
-                           cfg.hypersphere.eval_split_backbone)
+                           cfg.hypersphere.eval_split_backbone and not tc.frozen_bn, tc.frozen_bn)
         keys = list(sums)
         sums = dict(zip(keys, all_sum([float(sums[k]) for k in keys], info, dev), strict=True))
         t2 = time.perf_counter()
