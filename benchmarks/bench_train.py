@@ -76,7 +76,7 @@ def model_step_time(cache: Path, cfg, steps: int) -> dict:
     from gsat.hypersphere import Hypersphere
     from gsat.losses import loss_params
     from gsat.model import build_model
-    from gsat.train import forward_loss
+    from gsat.train import forward_loss, freeze_feature_bn
 
     grid = model_grid(cfg)
     ds = SampleDataset(cache, ["00"], sample_params(cfg, grid, train=True, labels=False))
@@ -88,6 +88,8 @@ def model_step_time(cache: Path, cfg, steps: int) -> dict:
     sphere.update_radius(0.5)
     lp = loss_params(cfg.loss)
     net.train()
+    if cfg.train.frozen_bn:  # as train_epoch runs it
+        freeze_feature_bn(net)
     times = []
     for _ in range(steps + 2):
         t0 = time.perf_counter()

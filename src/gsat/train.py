@@ -338,15 +338,15 @@ def forward_loss(net, batch: Batch, sphere: Hypersphere, lp: LossParams, eval_sp
     latents the centre and radius were estimated from, rather than by the training-mode ones;
     `eval_backbone`: and of the eval-mode backbone's q of the same batch, i.e. by the network as it maps.
     """
+    inner = net.module if isinstance(net, torch.nn.parallel.DistributedDataParallel) else net
     split_eval = eval_split and net.training and sphere.ready
     out = net(batch.features, batch.coords, batch.counts, batch.batch_size, lp.include_empty,
               recon_where=batch.supervision >= 0,  # eq. 11 reads the positives only: reconstruct just those
-              eval_features=split_eval and eval_backbone)
+              eval_features=split_eval and eval_backbone and inner.backbone.training)  # frozen BN: q is eval q
     target = cell_values(batch.supervision, out.cells)  # (N,) G at the cells, -1 = unlabeled
     split = None
     if split_eval:
-        head = net.module.head if isinstance(net, torch.nn.parallel.DistributedDataParallel) else net.head
-        split = eval_mode_distance(head, out.q if out.q_eval is None else out.q_eval, sphere.center)
+        split = eval_mode_distance(inner.head, out.q if out.q_eval is None else out.q_eval, sphere.center)
     return out, gsat_loss(out.latent, out.tau, out.recon, out.q, target, out.occupied, sphere.center, sphere.radius, lp,
                           split_distance=split, recon_rows=out.recon_rows)
 
@@ -635,7 +635,7 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         sampler.set_epoch(epoch)
         sums = train_epoch(model, train_loader, optimizer, scaler, sphere, lp, dev, amp,
                            f"epoch {epoch + 1}/{tc.epochs}", progress and info.main, cfg.hypersphere.eval_split,
-                           cfg.hypersphere.eval_split_backbone and not tc.frozen_bn, tc.frozen_bn)
+                           cfg.hypersphere.eval_split_backbone, tc.frozen_bn)
         keys = list(sums)
         sums = dict(zip(keys, all_sum([float(sums[k]) for k in keys], info, dev), strict=True))
         t2 = time.perf_counter()

@@ -81,7 +81,10 @@ class GSATNet(nn.Module):
         self, features: torch.Tensor, coords: torch.Tensor, counts: torch.Tensor, batch_size: int
     ) -> torch.Tensor:
         """q (B, D, nx, ny) from pillars: features (P, M, 7), coords (P, 3) [b, ix, iy], counts (P,)."""
-        pillar = self.pillar_encoder(features, counts)  # (P, C)
+        return self.pillar_feature_map(self.pillar_encoder(features, counts), coords, batch_size)
+
+    def pillar_feature_map(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int) -> torch.Tensor:
+        """q (B, D, nx, ny) from pillar features (P, C) at coords (P, 3): canvas -> backbone -> neck."""
         canvas = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny)
         return self.neck(self.backbone(canvas), self.nx, self.ny)  # (B, D, nx, ny)
 
@@ -111,9 +114,8 @@ class GSATNet(nn.Module):
         q_eval_map = None
         if eval_features:
             pillar, pillar_eval = self.pillar_encoder(features, counts, with_eval=True)  # (P, C) each
-            canvas = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny)
-            q_map = self.neck(self.backbone(canvas), self.nx, self.ny)  # (B, D, nx, ny)
-            q_eval_map = self.eval_neck_features(scatter_to_canvas(pillar_eval, coords, batch_size, self.nx, self.ny))
+            q_map = self.pillar_feature_map(pillar, coords, batch_size)  # (B, D, nx, ny)
+            q_eval_map = self.eval_pillar_feature_map(pillar_eval, coords, batch_size)
         else:
             q_map = self.feature_map(features, coords, counts, batch_size)  # (B, D, nx, ny)
         if include_empty:
@@ -134,13 +136,13 @@ class GSATNet(nn.Module):
                           q_eval=q_eval)
 
     @torch.inference_mode()
-    def eval_neck_features(self, canvas: torch.Tensor) -> torch.Tensor:
-        """q (B, D, nx, ny) of the backbone and neck in eval mode from a canvas (B, C, nx, ny); modes restored."""
+    def eval_pillar_feature_map(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int) -> torch.Tensor:
+        """`pillar_feature_map` with the backbone and neck in eval mode (BN running statistics); modes restored."""
         modes = [(m, m.training) for m in (*self.backbone.modules(), *self.neck.modules())]
         self.backbone.eval()
         self.neck.eval()
         try:
-            return self.neck(self.backbone(canvas), self.nx, self.ny)
+            return self.pillar_feature_map(pillar, coords, batch_size)
         finally:
             for m, mode in modes:
                 m.training = mode
