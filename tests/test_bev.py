@@ -303,6 +303,12 @@ def test_pillar_points_hold_the_kept_points_and_statistics_of_all_points():
     np.testing.assert_array_equal(pp.cell_index(), pp.coords[:, 0].astype(np.int64) * grid.ny + pp.coords[:, 1])
     empty = pillar_points(np.zeros((0, 3), np.float32), grid)
     assert empty.points.shape == (3, 0) and empty.padded().features.shape == (0, M, N_FEATURES)
+    rows = np.full((len(pp.points.T) + 2, N_FEATURES), np.nan, np.float32)
+    assert pp.point_features(out=rows[1:-1]) is not None  # written in place into a batch's rows
+    np.testing.assert_array_equal(rows[1:-1], pp.point_features())
+    assert np.isnan(rows[[0, -1]]).all()
+    with pytest.raises(ValueError, match="C-contiguous float32"):
+        pp.point_features(out=rows[:-1])
 
 
 def test_subset_is_roughly_uniform():

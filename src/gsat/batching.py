@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from gsat.bev import Grid, PillarPoints, Pillars
+from gsat.bev import N_FEATURES, Grid, PillarPoints, Pillars
 
 
 @dataclass
@@ -90,7 +90,14 @@ def collate(
     b = np.repeat(np.arange(len(pillars)), sizes)  # (P_total,)
     xy = np.concatenate([p.coords for p in pillars], axis=0).astype(np.int64)  # (P_total, 2)
     coords = torch.from_numpy(np.concatenate([b[:, None], xy], axis=1))  # (P_total, 3)
-    features = torch.from_numpy(np.concatenate([p.features for p in pillars], axis=0))  # (P_total, M, 7) | (K, 7)
+    if isinstance(pillars[0], PillarPoints):  # the rows written in place: no per-sample arrays to concatenate
+        sizes_k = np.array([p.points.shape[1] for p in pillars])  # (B,) kept points per sample
+        rows = np.empty((int(sizes_k.sum()), N_FEATURES), dtype=np.float32)  # (K_total, 7)
+        for p, lo, n in zip(pillars, np.cumsum(sizes_k) - sizes_k, sizes_k, strict=True):
+            p.point_features(out=rows[lo:lo + n])
+        features = torch.from_numpy(rows)
+    else:
+        features = torch.from_numpy(np.concatenate([p.features for p in pillars], axis=0))  # (P_total, M, 7)
     counts = torch.from_numpy(np.concatenate([p.counts for p in pillars]).astype(np.int64))
     sup = torch.from_numpy(np.stack([np.asarray(g, dtype=np.float32) for g in supervision]))  # (B, nx, ny)
     occ = torch.zeros(sup.shape, dtype=torch.bool)

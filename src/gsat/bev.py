@@ -215,20 +215,28 @@ class PillarPoints:
     max_points: int
     _cells: np.ndarray | None = field(default=None, repr=False)  # (P,) int64 linear index, see `cell_index`
 
-    def point_features(self) -> np.ndarray:
-        """Features (K, 7) float32 of the kept points, pillar-major, in the columns of `padded()`."""
+    def point_features(self, out: np.ndarray | None = None) -> np.ndarray:
+        """Features (K, 7) float32 of the kept points, pillar-major, in the columns of `padded()`.
+
+        out: a C-contiguous (K, 7) float32 array to write them into (a batch's rows), returned.
+        """
         from scipy.linalg.blas import sgemm  # local: keeps `import gsat.bev` light
 
         n_pil = len(self.counts)
+        k = int(self.points.shape[1])
+        if out is not None and (out.shape != (k, N_FEATURES) or out.dtype != np.float32
+                                or not out.flags.c_contiguous):
+            raise ValueError(f"point_features: out must be C-contiguous float32 ({k}, {N_FEATURES}), "
+                             f"got {out.dtype} {out.shape}")
         if n_pil == 0:
-            return np.zeros((0, N_FEATURES), np.float32)
+            return np.zeros((0, N_FEATURES), np.float32) if out is None else out
         table = np.zeros((n_pil, N_FEATURES), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0]
         table[:, 3:] = self.offsets
         kpid = np.repeat(np.arange(n_pil), self.counts.astype(np.int64))  # (K,) pillar of each kept point
         # Rows (K, 7) = table[kpid] + [xl yl z] @ _SPREAD by BLAS (exact: products with 1 and 0), in blocks
         # small enough that OpenBLAS stays on this thread (its spinning helpers stall a loaded machine).
         pts = self.points
-        feat = np.take(table, kpid, axis=0)
+        feat = np.take(table, kpid, axis=0, out=out)  # (K, 7)
         for i in range(0, len(kpid), _BLAS_ROWS):
             blk = slice(i, i + _BLAS_ROWS)
             sgemm(1.0, _SPREAD.T, pts[:, blk].T, beta=1.0, c=feat[blk].T, trans_b=1, overwrite_c=1)

@@ -71,7 +71,7 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 from gsat.bev import Grid, Pillars
-from gsat.model.backbone import upsample_aligned
+from gsat.model.backbone import sample_aligned, upsample_aligned
 from gsat.model.net import DenseMaps, GSATInference, GSATNet
 from gsat.model.pillar_encoder import exporting, linear_cell_index
 
@@ -89,28 +89,6 @@ def _fuse_conv_block(block: nn.Sequential) -> nn.Sequential:
     """Conv (no bias) + BN + ReLU -> Conv (with bias) + ReLU, eval-mode equivalent."""
     conv, bn = block[0], block[1]
     return nn.Sequential(fuse_conv_bn_eval(conv.eval(), bn.eval()), nn.ReLU())
-
-
-def sample_aligned(hidden: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-    """`upsample_aligned(hidden)` read only at cells (P, 3) [b, ix, iy]: features (P, C) of hidden (B, C, h, w).
-
-    Cell i of the full grid reads the coarse map at i / 2: coarse cell i / 2 for even i, the mean of
-    (i - 1) / 2 and (i + 1) / 2 for odd i, the last coarse cell where i + 1 runs past it (replicate pad).
-    """
-    b, c, h, w = hidden.shape
-    flat = hidden.permute(0, 2, 3, 1).reshape(b * h * w, c)  # (B*h*w, C); a view for channels_last input
-    ix, iy = coords[:, 1], coords[:, 2]
-    i0, j0 = torch.div(ix, 2, rounding_mode="trunc"), torch.div(iy, 2, rounding_mode="trunc")  # coords >= 0
-    i1 = torch.clamp(ix - i0, max=h - 1)  # ix - ix // 2 = i0 + (ix odd)
-    j1 = torch.clamp(iy - j0, max=w - 1)
-    base = coords[:, 0] * (h * w)
-    rows0, rows1 = base + i0 * w, base + i1 * w
-    idx = (rows0 + j0, rows0 + j1, rows1 + j0, rows1 + j1)  # the 4 neighbours (P,) each
-    if exporting():  # onnxruntime: four Gathers beat Concat + one Gather + Split
-        v = [flat.index_select(0, i) for i in idx]
-    else:  # eager: one gather of (4P,) rows
-        v = flat.contiguous().index_select(0, torch.cat(idx)).reshape(4, -1, c).unbind(0)
-    return 0.25 * ((v[0] + v[1]) + (v[2] + v[3]))  # (P, C); exactly v00 where i1 == i0 and j1 == j0
 
 
 def real_point_index(counts: torch.Tensor, max_points: int) -> torch.Tensor:

@@ -345,8 +345,10 @@ def forward_loss(net, batch: Batch, sphere: Hypersphere, lp: LossParams, eval_sp
               eval_features=split_eval and eval_backbone and inner.backbone.training)  # frozen BN: q is eval q
     target = cell_values(batch.supervision, out.cells)  # (N,) G at the cells, -1 = unlabeled
     split = None
-    if split_eval:
-        split = eval_mode_distance(inner.head, out.q if out.q_eval is None else out.q_eval, sphere.center)
+    if out.latent_eval is not None:  # the whole network in eval mode
+        split = latent_distance(out.latent_eval.float(), sphere.center)
+    elif split_eval:  # the eval-mode head on this forward's q (with frozen BN: the eval-mode q itself)
+        split = eval_mode_distance(inner.head, out.q, sphere.center)
     return out, gsat_loss(out.latent, out.tau, out.recon, out.q, target, out.occupied, sphere.center, sphere.radius, lp,
                           split_distance=split, recon_rows=out.recon_rows)
 

@@ -1,5 +1,6 @@
 """GSATNet: sizes, cell selection, head BN isolation from empty cells, dense maps, export, overfitting."""
 
+import copy
 import warnings
 
 import numpy as np
@@ -95,6 +96,30 @@ def test_dense_maps_agree_with_the_cell_forward_and_mark_empty_unknown():
     torch.testing.assert_close(cell_values(maps.distance, out.cells), (out.latent - center).norm(dim=1))
     torch.testing.assert_close(full.tau[batch.occupancy], maps.tau[batch.occupancy])
     assert not torch.isnan(full.tau).any()
+
+
+@pytest.mark.parametrize("nx,ny,include_empty", [(12, 11, False), (11, 12, True)])
+def test_eval_features_give_the_eval_mode_latents_of_the_training_forward(nx, ny, include_empty):
+    batch = _batch(nx, ny)
+    torch.manual_seed(0)
+    net = GSATNet(nx, ny)
+    for m in net.modules():  # non-trivial running statistics and affine parameters in every BN
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(-1.5, 1.5)  # negative scales too
+            m.bias.data.uniform_(-0.5, 0.5)
+    net.train()
+    out = net(batch.features, batch.coords, batch.counts, batch.batch_size, include_empty, eval_features=True)
+    assert out.latent_eval is not None and not out.latent_eval.requires_grad
+    assert all(m.training for m in net.modules())
+    reference = copy.deepcopy(net).eval()  # the BN statistics after this forward's update, as it maps
+    with torch.no_grad():
+        maps = reference.dense_maps(batch.features, batch.coords, batch.counts, batch.batch_size, torch.zeros(8),
+                                    empty_unknown=False)
+    want = maps.latent[out.cells[:, 0], out.cells[:, 1], out.cells[:, 2]]  # (N, 8)
+    torch.testing.assert_close(out.latent_eval, want, atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(out.latent, want, atol=1e-3)  # training mode (batch statistics, dropout) differs
 
 
 def test_single_scan_inference_wrapper_matches_and_exports_to_onnx(tmp_path):

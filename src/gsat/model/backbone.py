@@ -6,6 +6,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from gsat.model.pillar_encoder import exporting
+
 
 def conv_bn_relu(c_in: int, c_out: int, kernel: int = 3, stride: int = 1) -> nn.Sequential:
     """Conv (no bias) + BN + ReLU with 'same' padding."""
@@ -29,6 +31,38 @@ def upsample_aligned(x: torch.Tensor, nx: int, ny: int) -> torch.Tensor:
     if pad_x or pad_y:
         y = F.pad(y, (0, pad_y, 0, pad_x), mode="replicate")  # (B, C, nx, ny)
     return y
+
+
+def sample_aligned(hidden: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+    """`upsample_aligned(hidden)` read only at cells (P, 3) [b, ix, iy]: features (P, C) of hidden (B, C, h, w).
+
+    Cell i of the full grid reads the coarse map at i / 2: coarse cell i / 2 for even i, the mean of
+    (i - 1) / 2 and (i + 1) / 2 for odd i, the last coarse cell where i + 1 runs past it (replicate pad).
+    """
+    b, c, h, w = hidden.shape
+    flat = hidden.permute(0, 2, 3, 1).reshape(b * h * w, c)  # (B*h*w, C); a view for channels_last input
+    ix, iy = coords[:, 1], coords[:, 2]
+    i0, j0 = torch.div(ix, 2, rounding_mode="trunc"), torch.div(iy, 2, rounding_mode="trunc")  # coords >= 0
+    i1 = torch.clamp(ix - i0, max=h - 1)  # ix - ix // 2 = i0 + (ix odd)
+    j1 = torch.clamp(iy - j0, max=w - 1)
+    base = coords[:, 0] * (h * w)
+    rows0, rows1 = base + i0 * w, base + i1 * w
+    idx = (rows0 + j0, rows0 + j1, rows1 + j0, rows1 + j1)  # the 4 neighbours (P,) each
+    if exporting():  # onnxruntime: four Gathers beat Concat + one Gather + Split
+        v = [flat.index_select(0, i) for i in idx]
+    else:  # eager: one gather of (4P,) rows
+        v = flat.contiguous().index_select(0, torch.cat(idx)).reshape(4, -1, c).unbind(0)
+    return 0.25 * ((v[0] + v[1]) + (v[2] + v[3]))  # (P, C); exactly v00 where i1 == i0 and j1 == j0
+
+
+def folded_bn(weight: torch.Tensor, bias: torch.Tensor | None, bn: nn.BatchNorm1d | nn.BatchNorm2d
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight and bias of a conv / linear layer (out channels first) with the eval-mode BN after it folded in."""
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # (C_out,)
+    shift = bn.bias - bn.running_mean * scale
+    if bias is not None:
+        shift = shift + bias * scale
+    return weight * scale.view(-1, *([1] * (weight.dim() - 1))), shift
 
 
 class Backbone(nn.Module):

@@ -5,9 +5,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from gsat.model.backbone import Backbone, Neck
+from gsat.model.backbone import Backbone, Neck, folded_bn, sample_aligned
 from gsat.model.head import TraversabilityHead
 from gsat.model.pillar_encoder import PillarEncoder, linear_cell_index, scatter_to_canvas
 
@@ -22,7 +23,7 @@ class CellOutput(NamedTuple):
     cells: torch.Tensor  # (N, 3) int64 [b, ix, iy]
     occupied: torch.Tensor  # (N,) bool, the cell holds at least one point
     recon_rows: torch.Tensor | None = None  # (N,) bool, the cells reconstructed; None = every cell
-    q_eval: torch.Tensor | None = None  # (N, D) detached q of the network in eval mode (forward(eval_features=True))
+    latent_eval: torch.Tensor | None = None  # (N, L) z of the network in eval mode, no grad (eval_features=True)
 
 
 class DenseMaps(NamedTuple):
@@ -107,15 +108,14 @@ class GSATNet(nn.Module):
         """Training forward: the head runs on occupied cells (pillar order), or on all cells if include_empty.
 
         recon_where (B, nx, ny) bool: the cells whose reconstruction is wanted (training: the positives,
-        the only cells eq. 11 reads); None reconstructs every cell. eval_features: also `q_eval`, the q
+        the only cells eq. 11 reads); None reconstructs every cell. eval_features: also `latent_eval`, the z
         of the same cells from the network in eval mode (BN running statistics), without grad; the
-        pillar encoder's max over the points is shared, the backbone and neck run once more.
+        pillar encoder's max over the points is shared, the rest runs once more (`eval_cell_latents`).
         """
-        q_eval_map = None
+        pillar_eval = None
         if eval_features:
             pillar, pillar_eval = self.pillar_encoder(features, counts, with_eval=True)  # (P, C) each
             q_map = self.pillar_feature_map(pillar, coords, batch_size)  # (B, D, nx, ny)
-            q_eval_map = self.eval_pillar_feature_map(pillar_eval, coords, batch_size)
         else:
             q_map = self.feature_map(features, coords, counts, batch_size)  # (B, D, nx, ny)
         if include_empty:
@@ -131,21 +131,35 @@ class GSATNet(nn.Module):
             rows = recon_where[cells[:, 0], cells[:, 1], cells[:, 2]]  # (N,)
             rows[:2] = True  # the branch's batch norm needs >= 2 rows in training (and NaNs on none); no sync
         z, tau, recon = self.head(q, rows)
-        q_eval = None if q_eval_map is None else self.gather_cells(q_eval_map, cells)  # (N, D)
+        z_eval = None if pillar_eval is None else self.eval_cell_latents(pillar_eval, coords, batch_size, cells)
         return CellOutput(q=q, latent=z, tau=tau, recon=recon, cells=cells, occupied=occupied, recon_rows=rows,
-                          q_eval=q_eval)
+                          latent_eval=z_eval)
 
     @torch.inference_mode()
-    def eval_pillar_feature_map(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int) -> torch.Tensor:
-        """`pillar_feature_map` with the backbone and neck in eval mode (BN running statistics); modes restored."""
-        modes = [(m, m.training) for m in (*self.backbone.modules(), *self.neck.modules())]
-        self.backbone.eval()
-        self.neck.eval()
-        try:
-            return self.pillar_feature_map(pillar, coords, batch_size)
-        finally:
-            for m, mode in modes:
-                m.training = mode
+    def eval_cell_latents(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int,
+                          cells: torch.Tensor) -> torch.Tensor:
+        """Latents z (N, L) at cells (N, 3) of the network in eval mode, from eval-mode pillar features (P, C).
+
+        = `dense_maps(...).latent` at the cells (within float rounding) in any module mode: every BN is
+        folded into the conv or linear before it (running statistics), dropout is off, and the neck's 1x1
+        conv and the head's first linear run on the stride-2 map, so only the cells are interpolated
+        (they commute: the x2 bilinear weights sum to one). No module state is read but weights and
+        running statistics; nothing is written.
+        """
+        x = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny) channels_last
+        for block in self.backbone.layers:
+            conv = block[0]
+            w, b = folded_bn(conv.weight, None, block[1])
+            x = torch.relu_(F.conv2d(x, w, b, conv.stride, conv.padding))  # (B, C, h, w)
+        bsz, c, h, w_ = x.shape
+        rows = x.permute(0, 2, 3, 1).reshape(bsz * h * w_, c)  # (B*h*w, C), a view when channels_last
+        w, b = folded_bn(self.neck.proj[0].weight, None, self.neck.proj[1])  # (D, C, 1, 1), (D,)
+        q = torch.relu_(torch.addmm(b, rows, w[:, :, 0, 0].t()))  # (B*h*w, D) q on the stride-2 map
+        first = self.head.encoder[0]  # Linear(D, H) + BN + ReLU + Dropout
+        w, b = folded_bn(first[0].weight, first[0].bias, first[1])  # (H, D), (H,)
+        hidden = torch.addmm(b, q, w.t()).view(bsz, h, w_, -1).permute(0, 3, 1, 2)  # (B, H, h, w) channels_last
+        hidden = torch.relu_(sample_aligned(hidden, cells))  # (N, H) the x2 bilinear sample, then ReLU
+        return self.head.encoder[1](hidden)  # (N, L)
 
     def dense_maps(
         self,

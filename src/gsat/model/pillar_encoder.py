@@ -122,4 +122,4 @@ def scatter_to_canvas(
     c = pillar_features.shape[1]
     flat = pillar_features.new_zeros((batch_size * nx * ny, c))  # (B*nx*ny, C)
     flat = flat.index_put((linear_cell_index(coords, nx, ny),), pillar_features)  # one write per pillar
-    return flat.reshape(batch_size, nx, ny, c).permute(0, 3, 1, 2).contiguous()  # (B, C, nx, ny)
+    return flat.reshape(batch_size, nx, ny, c).permute(0, 3, 1, 2)  # (B, C, nx, ny), strides of NHWC (channels_last)
