@@ -43,9 +43,11 @@ def _randomize_bn(net: torch.nn.Module, seed: int = 0) -> None:
                 m.bias.data.copy_(0.3 * torch.randn(n, generator=g))
 
 
-def _checkpoint(path, length: float = 6.0, seed: int = 0):
+def _checkpoint(path, length: float = 6.0, seed: int = 0, cell_skip: bool | None = None):
     """A minimal gsat checkpoint (model, hypersphere, config, grid, epoch) of an untrained network."""
     cfg = Config()
+    if cell_skip is not None:
+        cfg.model.cell_skip = cell_skip
     cfg.grid.length_x = cfg.grid.length_y = length
     grid = Grid.centered(length, length, cfg.grid.resolution)
     torch.manual_seed(seed)
@@ -70,10 +72,10 @@ def _assert_maps_close(a, b, atol: float) -> None:
             np.testing.assert_allclose(x, y, atol=atol, rtol=0, equal_nan=True, err_msg=name)
 
 
-@pytest.mark.parametrize(("nx", "ny"), [(24, 20), (23, 17)])
-def test_fused_network_matches_gsatnet_dense_maps(nx, ny):
+@pytest.mark.parametrize(("nx", "ny", "cell_skip"), [(24, 20, False), (23, 17, False), (23, 17, True)])
+def test_fused_network_matches_gsatnet_dense_maps(nx, ny, cell_skip):
     torch.manual_seed(1)
-    net = GSATNet(nx, ny).eval()
+    net = GSATNet(nx, ny, cell_skip=cell_skip).eval()
     _randomize_bn(net)
     before = {k: v.clone() for k, v in net.state_dict().items()}
     fused = fuse_for_inference(net)
@@ -106,8 +108,9 @@ def test_sample_aligned_reads_the_upsampled_map_at_the_cells(nx, ny):
     torch.testing.assert_close(sample_aligned(hidden, cells), want, atol=1e-6, rtol=0)
 
 
-def test_onnx_export_of_a_checkpoint_matches_torch_and_carries_metadata(tmp_path):
-    ckpt = _checkpoint(tmp_path / "last.pt")
+@pytest.mark.parametrize("cell_skip", [False, True])
+def test_onnx_export_of_a_checkpoint_matches_torch_and_carries_metadata(tmp_path, cell_skip):
+    ckpt = _checkpoint(tmp_path / "last.pt", cell_skip=cell_skip)
     grid = Grid.centered(4.5, 3.3, 0.15)  # 30 x 22: another grid than the trained 40 x 40
     pts = synthetic_scan(seed=1, n_ground=20000, max_range=6.0, height=0.8)
     summary = export_onnx(ckpt, tmp_path / "gsat.onnx", grid=grid, points=pts)
@@ -201,10 +204,11 @@ def test_onnx_matches_torch_on_the_real_rellis_scan(tmp_path, rellis_scan):
                        GSATPredictor.from_checkpoint(ckpt, grid).predict(pts), atol=1e-4)
 
 
-def test_compact_encoder_and_cell_outputs_equal_the_padded_dense_path():
+@pytest.mark.parametrize("cell_skip", [False, True])
+def test_compact_encoder_and_cell_outputs_equal_the_padded_dense_path(cell_skip):
     torch.manual_seed(4)
     grid = Grid.centered(4.5, 3.0, 0.15)
-    net = GSATNet(grid.nx, grid.ny).eval()
+    net = GSATNet(grid.nx, grid.ny, cell_skip=cell_skip).eval()
     _randomize_bn(net, 4)
     fused = fuse_for_inference(net)
     center = torch.randn(net.latent_dim)

@@ -64,6 +64,7 @@ class ModelConfig:
     recon_hidden: int = 16
     dropout: float = 0.2
     latent_activation: bool = True  # branches read BN + ReLU + dropout of z (authors' layout), else z itself
+    cell_skip: bool = False  # q += 1x1 conv + BN + ReLU of the full-resolution pillar canvas (not in the paper)
     empty_cells_unknown: bool = True  # maps mark cells without points unknown
 
 

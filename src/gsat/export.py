@@ -71,7 +71,7 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 from gsat.bev import Grid, Pillars
-from gsat.model.backbone import sample_aligned, upsample_aligned
+from gsat.model.backbone import folded_bn, sample_aligned, upsample_aligned
 from gsat.model.net import DenseMaps, GSATInference, GSATNet
 from gsat.model.pillar_encoder import exporting, linear_cell_index
 
@@ -147,9 +147,21 @@ class FusedGSATNet(nn.Module):
         quarter = 0.25 * self.cell_linear.weight.detach()[:, :, 0, 0]  # (H, D): / 4 of the 4-tap mean folded in
         self.register_buffer("cell_weight_quarter_t", quarter.t().contiguous())  # (D, H)
         self.register_buffer("cell_bias_quarter", 0.25 * self.cell_linear.bias.detach())  # (H,)
+        # Full-resolution skip (model.cell_skip): q += ReLU(W_s v + b_s) of the pillar's own features v; its share
+        # of the head's first layer (H, D) is applied per cell after the x2 sampling (pre-activation, no bias).
+        self.has_skip = net.skip is not None
+        if self.has_skip:
+            w_s, b_s = folded_bn(net.skip[0].weight.detach(), None, net.skip[1])  # (D, C, 1, 1), (D,)
+            self.register_buffer("skip_weight_t", w_s[:, :, 0, 0].t().contiguous())  # (C, D)
+            self.register_buffer("skip_bias", b_s.detach().clone())  # (D,)
+            self.register_buffer("skip_cell_weight_t", self.cell_linear.weight.detach()[:, :, 0, 0].t().contiguous())
         for p in self.parameters():
             p.requires_grad_(False)
         self.eval()
+
+    def skip_hidden(self, pillar: torch.Tensor) -> torch.Tensor:
+        """The skip's pre-activation share (N, H) of the head's first layer, from canvas features (N, C)."""
+        return torch.relu_(torch.addmm(self.skip_bias, pillar, self.skip_weight_t)) @ self.skip_cell_weight_t
 
     def train(self, mode: bool = True) -> FusedGSATNet:
         """Stays in eval mode (the folded BN statistics are frozen)."""
@@ -206,7 +218,8 @@ class FusedGSATNet(nn.Module):
         hidden = torch.addmm(self.cell_bias_quarter, q, self.cell_weight_quarter_t)  # (h*w, H) / 4 (exact)
         taps = self.upsample_taps(h, w).to(cells.device).index_select(1, cells)  # (4, P) stride-2 rows
         v = hidden.index_select(0, taps.reshape(-1)).view(4, -1, hidden.shape[1])  # (4, P, H)
-        z, tau = self.head(v.sum(dim=0))  # (P, L), (P,): the x2 bilinear sample of `sample_aligned`
+        h = v.sum(dim=0)  # (P, H) the x2 bilinear sample of `sample_aligned`
+        z, tau = self.head(h + self.skip_hidden(pillar) if self.has_skip else h)  # (P, L), (P,)
         dist = (z - center.to(z.dtype)).square_().sum(dim=1).sqrt_()  # (P,) ||z - o||
         return z, tau, dist
 
@@ -267,7 +280,8 @@ class FusedGSATNet(nn.Module):
         )
         center = center.to(hidden.dtype)
         if empty_unknown:
-            z, tau_cells = self.head(sample_aligned(hidden, coords))  # (P, L), (P,)
+            h = sample_aligned(hidden, coords)  # (P, H)
+            z, tau_cells = self.head(h + self.skip_hidden(pillar) if self.has_skip else h)  # (P, L), (P,)
             nan = float("nan")
             latent = torch.full((n, self.latent_dim), nan, dtype=z.dtype, device=z.device).index_put((lin,), z)
             tau = torch.full((n,), nan, dtype=z.dtype, device=z.device).index_put((lin,), tau_cells)
@@ -275,7 +289,10 @@ class FusedGSATNet(nn.Module):
             distance = torch.full((n,), nan, dtype=z.dtype, device=z.device).index_put((lin,), dist_cells)
         else:
             up = upsample_aligned(hidden, nx, ny)  # (B, H, nx, ny)
-            latent, tau = self.head(up.permute(0, 2, 3, 1).reshape(n, up.shape[1]))
+            h = up.permute(0, 2, 3, 1).reshape(n, up.shape[1])  # (n, H)
+            if self.has_skip:  # every cell's canvas row (zeros where empty)
+                h = h + self.skip_hidden(canvas.permute(0, 2, 3, 1).reshape(n, canvas.shape[1]))
+            latent, tau = self.head(h)
             distance = torch.linalg.vector_norm(latent - center, dim=1)
         shape = (batch_size, nx, ny)
         return DenseMaps(tau=tau.reshape(shape), distance=distance.reshape(shape),

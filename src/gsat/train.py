@@ -244,6 +244,9 @@ def load_checkpoint(path: Path) -> dict:
     missing = {"model", "hypersphere", "config", "grid", "epoch"} - set(ckpt)
     if missing:
         raise DataError(f"{path}: not a gsat checkpoint (lacks {', '.join(sorted(missing))})")
+    model_cfg = ckpt["config"].get("model") if isinstance(ckpt["config"], dict) else None
+    if isinstance(model_cfg, dict) and "cell_skip" not in model_cfg:  # written before the option: its weights say
+        model_cfg["cell_skip"] = any(k.startswith("skip.") for k in ckpt["model"])
     return ckpt
 
 

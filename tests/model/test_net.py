@@ -98,11 +98,12 @@ def test_dense_maps_agree_with_the_cell_forward_and_mark_empty_unknown():
     assert not torch.isnan(full.tau).any()
 
 
-@pytest.mark.parametrize("nx,ny,include_empty", [(12, 11, False), (11, 12, True)])
-def test_eval_features_give_the_eval_mode_latents_of_the_training_forward(nx, ny, include_empty):
+@pytest.mark.parametrize("nx,ny,include_empty,cell_skip", [(12, 11, False, False), (11, 12, True, False),
+                                                           (12, 11, False, True), (11, 12, True, True)])
+def test_eval_features_give_the_eval_mode_latents_of_the_training_forward(nx, ny, include_empty, cell_skip):
     batch = _batch(nx, ny)
     torch.manual_seed(0)
-    net = GSATNet(nx, ny)
+    net = GSATNet(nx, ny, cell_skip=cell_skip)
     for m in net.modules():  # non-trivial running statistics and affine parameters in every BN
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
             m.running_mean.uniform_(-0.5, 0.5)

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from gsat.model.backbone import Backbone, Neck, folded_bn, sample_aligned
+from gsat.model.backbone import Backbone, Neck, conv_bn_relu, folded_bn, sample_aligned
 from gsat.model.head import TraversabilityHead
 from gsat.model.pillar_encoder import PillarEncoder, linear_cell_index, scatter_to_canvas
 
@@ -67,6 +67,7 @@ class GSATNet(nn.Module):
         recon_hidden: int = 16,
         dropout: float = 0.2,
         latent_activation: bool = True,
+        cell_skip: bool = False,
     ):
         super().__init__()
         self.nx, self.ny = int(nx), int(ny)
@@ -74,6 +75,7 @@ class GSATNet(nn.Module):
         self.pillar_encoder = PillarEncoder(in_features, pillar_channels)
         self.backbone = Backbone(pillar_channels, backbone_channels)
         self.neck = Neck(backbone_channels, feature_dim)
+        self.skip = conv_bn_relu(pillar_channels, feature_dim, kernel=1) if cell_skip else None
         self.head = TraversabilityHead(
             feature_dim, encoder_hidden, latent_dim, recon_hidden, dropout, latent_activation
         )
@@ -87,7 +89,8 @@ class GSATNet(nn.Module):
     def pillar_feature_map(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int) -> torch.Tensor:
         """q (B, D, nx, ny) from pillar features (P, C) at coords (P, 3): canvas -> backbone -> neck."""
         canvas = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny)
-        return self.neck(self.backbone(canvas), self.nx, self.ny)  # (B, D, nx, ny)
+        q = self.neck(self.backbone(canvas), self.nx, self.ny)  # (B, D, nx, ny)
+        return q if self.skip is None else q + self.skip(canvas)
 
     def gather_cells(self, q: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """Per-cell features (N, D) of q (B, D, nx, ny) at cells (N, 3)."""
@@ -143,10 +146,11 @@ class GSATNet(nn.Module):
         = `dense_maps(...).latent` at the cells (within float rounding) in any module mode: every BN is
         folded into the conv or linear before it (running statistics), dropout is off, and the neck's 1x1
         conv and the head's first linear run on the stride-2 map, so only the cells are interpolated
-        (they commute: the x2 bilinear weights sum to one). No module state is read but weights and
-        running statistics; nothing is written.
+        (they commute: the x2 bilinear weights sum to one); the full-resolution skip (`cell_skip`) adds its
+        share of that layer per cell. No module state is read but weights and running statistics; nothing
+        is written.
         """
-        x = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny) channels_last
+        x = canvas = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny) channels_last
         for block in self.backbone.layers:
             conv = block[0]
             w, b = folded_bn(conv.weight, None, block[1])
@@ -158,8 +162,14 @@ class GSATNet(nn.Module):
         first = self.head.encoder[0]  # Linear(D, H) + BN + ReLU + Dropout
         w, b = folded_bn(first[0].weight, first[0].bias, first[1])  # (H, D), (H,)
         hidden = torch.addmm(b, q, w.t()).view(bsz, h, w_, -1).permute(0, 3, 1, 2)  # (B, H, h, w) channels_last
-        hidden = torch.relu_(sample_aligned(hidden, cells))  # (N, H) the x2 bilinear sample, then ReLU
-        return self.head.encoder[1](hidden)  # (N, L)
+        hidden = sample_aligned(hidden, cells)  # (N, H) the x2 bilinear sample
+        if self.skip is not None:  # + the head's first layer of the skip at the cells (no bias: it is in hidden)
+            rows = canvas.permute(0, 2, 3, 1).reshape(-1, canvas.shape[1])  # (B*nx*ny, C) a view
+            w_s, b_s = folded_bn(self.skip[0].weight, None, self.skip[1])  # (D, C, 1, 1), (D,)
+            skip = torch.relu_(torch.addmm(b_s, rows.index_select(0, linear_cell_index(cells, self.nx, self.ny)),
+                                           w_s[:, :, 0, 0].t()))  # (N, D)
+            hidden = hidden + skip @ w.t()
+        return self.head.encoder[1](torch.relu_(hidden))  # (N, L)
 
     def dense_maps(
         self,
@@ -241,4 +251,5 @@ def build_model(cfg, nx: int, ny: int) -> GSATNet:
         recon_hidden=cfg.recon_hidden,
         dropout=cfg.dropout,
         latent_activation=cfg.latent_activation,
+        cell_skip=cfg.cell_skip,
     )
