@@ -268,11 +268,14 @@ def test_retain_freed_memory_reuses_big_blocks_instead_of_faulting_them_in():
     rows = (40 << 20) // 128  # a 40 MiB (rows, 32) float32 tensor: above glibc's default 32 MiB mmap limit
     for _ in range(3):  # warm-up: the heap grows to hold the block
         torch.ones(rows, 32).add_(1.0)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    faults = []
     for _ in range(5):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         torch.ones(rows, 32).add_(1.0)
-    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-    assert faults < 5000  # fresh mmap pages: 10240 faults per allocation (51k measured without the setting)
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    # fresh mmap pages: 10240 faults per allocation (51k in all measured without the setting); one allocation
+    # may still grow the heap when earlier tests left it fragmented
+    assert sorted(faults)[3] < 2000, faults
 
 
 def test_frozen_bn_trains_the_features_on_running_statistics_recalibrated_before_each_estimate(cache, tmp_path):
