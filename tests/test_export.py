@@ -43,7 +43,7 @@ def _randomize_bn(net: torch.nn.Module, seed: int = 0) -> None:
                 m.bias.data.copy_(0.3 * torch.randn(n, generator=g))
 
 
-def _checkpoint(path, length: float = 6.0, seed: int = 0, cell_skip: bool | None = None):
+def _checkpoint(path, length: float = 6.0, seed: int = 0, cell_skip: str | None = None):
     """A minimal gsat checkpoint (model, hypersphere, config, grid, epoch) of an untrained network."""
     cfg = Config()
     if cell_skip is not None:
@@ -72,7 +72,8 @@ def _assert_maps_close(a, b, atol: float) -> None:
             np.testing.assert_allclose(x, y, atol=atol, rtol=0, equal_nan=True, err_msg=name)
 
 
-@pytest.mark.parametrize(("nx", "ny", "cell_skip"), [(24, 20, False), (23, 17, False), (23, 17, True)])
+@pytest.mark.parametrize(("nx", "ny", "cell_skip"),
+                         [(24, 20, "none"), (23, 17, "none"), (23, 17, "pillar"), (24, 20, "stats")])
 def test_fused_network_matches_gsatnet_dense_maps(nx, ny, cell_skip):
     torch.manual_seed(1)
     net = GSATNet(nx, ny, cell_skip=cell_skip).eval()
@@ -108,7 +109,7 @@ def test_sample_aligned_reads_the_upsampled_map_at_the_cells(nx, ny):
     torch.testing.assert_close(sample_aligned(hidden, cells), want, atol=1e-6, rtol=0)
 
 
-@pytest.mark.parametrize("cell_skip", [False, True])
+@pytest.mark.parametrize("cell_skip", ["none", "pillar", "stats"])
 def test_onnx_export_of_a_checkpoint_matches_torch_and_carries_metadata(tmp_path, cell_skip):
     ckpt = _checkpoint(tmp_path / "last.pt", cell_skip=cell_skip)
     grid = Grid.centered(4.5, 3.3, 0.15)  # 30 x 22: another grid than the trained 40 x 40
@@ -204,7 +205,7 @@ def test_onnx_matches_torch_on_the_real_rellis_scan(tmp_path, rellis_scan):
                        GSATPredictor.from_checkpoint(ckpt, grid).predict(pts), atol=1e-4)
 
 
-@pytest.mark.parametrize("cell_skip", [False, True])
+@pytest.mark.parametrize("cell_skip", ["none", "pillar", "stats"])
 def test_compact_encoder_and_cell_outputs_equal_the_padded_dense_path(cell_skip):
     torch.manual_seed(4)
     grid = Grid.centered(4.5, 3.0, 0.15)
@@ -231,7 +232,7 @@ def test_compact_encoder_and_cell_outputs_equal_the_padded_dense_path(cell_skip)
                                                (torch.from_numpy(by_count), widths.tolist()))
         torch.testing.assert_close(got_slots, got, atol=1e-6, rtol=0)
         dense = net.dense_maps(torch.from_numpy(pil.features), coords, counts, 1, center, True)
-        z, tau, dist = fused.cell_outputs(got, torch.from_numpy(pp.cell_index()), center)
+        z, tau, dist = fused.cell_outputs(got, torch.from_numpy(pp.cell_index()), center, torch.from_numpy(pp.offsets))
     ix, iy = coords[:, 1], coords[:, 2]
     torch.testing.assert_close(tau, dense.tau[0, ix, iy], atol=1e-5, rtol=0)
     torch.testing.assert_close(dist, dense.distance[0, ix, iy], atol=1e-5, rtol=0)

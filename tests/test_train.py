@@ -309,7 +309,7 @@ def test_frozen_bn_trains_the_features_on_running_statistics_recalibrated_before
         assert not torch.equal(net.head.latent_bn.running_mean, head_before)
 
 
-@pytest.mark.parametrize("cell_skip", [False, True])
+@pytest.mark.parametrize("cell_skip", ["none", "pillar", "stats"])
 def test_checkpoints_written_before_the_cell_skip_option_load_with_their_layout(tmp_path, cell_skip):
     from dataclasses import asdict
 
@@ -327,6 +327,6 @@ def test_checkpoints_written_before_the_cell_skip_option_load_with_their_layout(
     torch.save({"model": net.state_dict(), "hypersphere": sphere.state_dict(), "config": old, "grid": asdict(grid),
                 "epoch": 0}, tmp_path / "old.pt")
     ckpt = load_checkpoint(tmp_path / "old.pt")
-    assert ckpt["config"]["model"]["cell_skip"] is cell_skip
+    assert ckpt["config"]["model"]["cell_skip"] == cell_skip
     loaded, _ = model_from_checkpoint(ckpt)
-    assert (loaded.skip is not None) is cell_skip
+    assert loaded.cell_skip == cell_skip and (loaded.skip is None) == (cell_skip == "none")

@@ -160,8 +160,9 @@ def _stage_times(scan: BenchScan, pred, backend: str) -> dict[str, float]:
     else:
         counts = torch.from_numpy(pp.counts.astype(np.int64))
         with torch.inference_mode():
-            pillar = pred.net.encode_pillar_points(torch.from_numpy(pp.points.T), torch.from_numpy(pp.offsets), counts)
-            _, tau, dist = pred.net.cell_outputs(pillar, torch.from_numpy(pp.cell_index()), pred.center)
+            offsets = torch.from_numpy(pp.offsets)
+            pillar = pred.net.encode_pillar_points(torch.from_numpy(pp.points.T), offsets, counts)
+            _, tau, dist = pred.net.cell_outputs(pillar, torch.from_numpy(pp.cell_index()), pred.center, offsets)
         tau, dist = tau.numpy(), dist.numpy()
     t3 = time.perf_counter()
     layers_from_pillars(pp, tau, dist, pred.radius)

@@ -64,7 +64,9 @@ class ModelConfig:
     recon_hidden: int = 16
     dropout: float = 0.2
     latent_activation: bool = True  # branches read BN + ReLU + dropout of z (authors' layout), else z itself
-    cell_skip: bool = False  # q += 1x1 conv + BN + ReLU of the full-resolution pillar canvas (not in the paper)
+    # q += 1x1 conv + BN + ReLU at full resolution (not in the paper): none | pillar (the pillar canvas) | stats
+    # (each pillar's mean x_l, y_l, z and sigma_z)
+    cell_skip: str = "none"
     empty_cells_unknown: bool = True  # maps mark cells without points unknown
 
 

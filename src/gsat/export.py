@@ -72,7 +72,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 from gsat.bev import Grid, Pillars
 from gsat.model.backbone import folded_bn, sample_aligned, upsample_aligned
-from gsat.model.net import DenseMaps, GSATInference, GSATNet
+from gsat.model.net import DenseMaps, GSATInference, GSATNet, pillar_stats
 from gsat.model.pillar_encoder import exporting, linear_cell_index
 
 log = logging.getLogger(__name__)
@@ -147,9 +147,9 @@ class FusedGSATNet(nn.Module):
         quarter = 0.25 * self.cell_linear.weight.detach()[:, :, 0, 0]  # (H, D): / 4 of the 4-tap mean folded in
         self.register_buffer("cell_weight_quarter_t", quarter.t().contiguous())  # (D, H)
         self.register_buffer("cell_bias_quarter", 0.25 * self.cell_linear.bias.detach())  # (H,)
-        # Full-resolution skip (model.cell_skip): q += ReLU(W_s v + b_s) of the pillar's own features v; its share
-        # of the head's first layer (H, D) is applied per cell after the x2 sampling (pre-activation, no bias).
-        self.has_skip = net.skip is not None
+        # Full-resolution skip (model.cell_skip): q += ReLU(W_s v + b_s) of the pillar's own features or statistics
+        # v; its share of the head's first layer (H, D) is added per cell after the x2 sampling (no bias).
+        self.has_skip, self.cell_skip = net.skip is not None, net.cell_skip
         if self.has_skip:
             w_s, b_s = folded_bn(net.skip[0].weight.detach(), None, net.skip[1])  # (D, C, 1, 1), (D,)
             self.register_buffer("skip_weight_t", w_s[:, :, 0, 0].t().contiguous())  # (C, D)
@@ -160,7 +160,7 @@ class FusedGSATNet(nn.Module):
         self.eval()
 
     def skip_hidden(self, pillar: torch.Tensor) -> torch.Tensor:
-        """The skip's pre-activation share (N, H) of the head's first layer, from canvas features (N, C)."""
+        """The skip's pre-activation share (N, H) of the head's first layer, from its input rows (N, C_skip)."""
         return torch.relu_(torch.addmm(self.skip_bias, pillar, self.skip_weight_t)) @ self.skip_cell_weight_t
 
     def train(self, mode: bool = True) -> FusedGSATNet:
@@ -201,7 +201,8 @@ class FusedGSATNet(nn.Module):
         x += torch.addmm(self.point_linear.bias, offsets, self.pillar_weight_t)  # (P, C) per-pillar term + bias
         return torch.relu_(x)
 
-    def cell_outputs(self, pillar: torch.Tensor, cells: torch.Tensor, center: torch.Tensor):
+    def cell_outputs(self, pillar: torch.Tensor, cells: torch.Tensor, center: torch.Tensor,
+                     offsets: torch.Tensor | None = None):
         """Latent z (P, L), tau (P,) and ||z - center|| (P,) of one scan's occupied cells, from pillar features (P, C).
 
         cells (P,) int64 linear index ix * ny + iy. Only the backbone runs densely (convs on the canvas and
@@ -219,7 +220,14 @@ class FusedGSATNet(nn.Module):
         taps = self.upsample_taps(h, w).to(cells.device).index_select(1, cells)  # (4, P) stride-2 rows
         v = hidden.index_select(0, taps.reshape(-1)).view(4, -1, hidden.shape[1])  # (4, P, H)
         h = v.sum(dim=0)  # (P, H) the x2 bilinear sample of `sample_aligned`
-        z, tau = self.head(h + self.skip_hidden(pillar) if self.has_skip else h)  # (P, L), (P,)
+        if self.has_skip:
+            if self.cell_skip == "stats":
+                if offsets is None:
+                    raise ValueError("cell_outputs: model.cell_skip=stats needs the pillars' offsets (P, 4)")
+                h = h + self.skip_hidden(torch.cat([-offsets[:, :3], offsets[:, 3:4]], dim=1))  # pillar_stats
+            else:
+                h = h + self.skip_hidden(pillar)
+        z, tau = self.head(h)  # (P, L), (P,)
         dist = (z - center.to(z.dtype)).square_().sum(dim=1).sqrt_()  # (P,) ||z - o||
         return z, tau, dist
 
@@ -272,6 +280,7 @@ class FusedGSATNet(nn.Module):
         nx, ny = self.nx, self.ny
         pillar = self.encode_pillars(features, counts)  # (P, C)
         canvas = scatter_channels_last(pillar, coords, batch_size, nx, ny)  # (B, C, nx, ny)
+        skip_rows = pillar_stats(features, counts) if self.cell_skip == "stats" else pillar  # (P, C_skip)
         hidden = self.cell_linear(self.neck(self.backbone(canvas)))  # (B, H, h, w) at stride 2
         n = batch_size * nx * ny
         lin = linear_cell_index(coords, nx, ny)  # (P,)
@@ -281,7 +290,7 @@ class FusedGSATNet(nn.Module):
         center = center.to(hidden.dtype)
         if empty_unknown:
             h = sample_aligned(hidden, coords)  # (P, H)
-            z, tau_cells = self.head(h + self.skip_hidden(pillar) if self.has_skip else h)  # (P, L), (P,)
+            z, tau_cells = self.head(h + self.skip_hidden(skip_rows) if self.has_skip else h)  # (P, L), (P,)
             nan = float("nan")
             latent = torch.full((n, self.latent_dim), nan, dtype=z.dtype, device=z.device).index_put((lin,), z)
             tau = torch.full((n,), nan, dtype=z.dtype, device=z.device).index_put((lin,), tau_cells)
@@ -290,8 +299,9 @@ class FusedGSATNet(nn.Module):
         else:
             up = upsample_aligned(hidden, nx, ny)  # (B, H, nx, ny)
             h = up.permute(0, 2, 3, 1).reshape(n, up.shape[1])  # (n, H)
-            if self.has_skip:  # every cell's canvas row (zeros where empty)
-                h = h + self.skip_hidden(canvas.permute(0, 2, 3, 1).reshape(n, canvas.shape[1]))
+            if self.has_skip:  # every cell's row of the skip's canvas (zeros where empty)
+                skip_canvas = scatter_channels_last(skip_rows, coords, batch_size, nx, ny)
+                h = h + self.skip_hidden(skip_canvas.permute(0, 2, 3, 1).reshape(n, skip_canvas.shape[1]))
             latent, tau = self.head(h)
             distance = torch.linalg.vector_norm(latent - center, dim=1)
         shape = (batch_size, nx, ny)

@@ -114,7 +114,7 @@ class GSATPredictor:
                 points_t = torch.from_numpy(pp.points.T).to(self.device)  # (K, 3) view of (3, K)
                 pillar = self.net.encode_pillar_points(points_t, offsets, counts)
             cells = torch.from_numpy(pp.cell_index()).to(self.device)  # (P,)
-            _, tau, dist = self.net.cell_outputs(pillar, cells, self.center)  # (P,) each
+            _, tau, dist = self.net.cell_outputs(pillar, cells, self.center, offsets)  # (P,) each
             return layers_from_pillars(pp, tau.float().cpu().numpy(), dist.float().cpu().numpy(), self.radius)
         coords = torch.from_numpy(pp.coords.astype(np.int64)).to(self.device)
         coords = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)  # (P, 3) [0, ix, iy]

@@ -58,6 +58,7 @@ from gsat.hypersphere import Hypersphere, SphereStats, hypersphere_params, laten
 from gsat.losses import LossParams, gsat_loss, loss_params
 from gsat.metrics import BinaryAccumulator
 from gsat.model import GSATNet, build_model
+from gsat.model.net import N_PILLAR_STATS
 
 log = logging.getLogger(__name__)
 
@@ -246,7 +247,8 @@ def load_checkpoint(path: Path) -> dict:
         raise DataError(f"{path}: not a gsat checkpoint (lacks {', '.join(sorted(missing))})")
     model_cfg = ckpt["config"].get("model") if isinstance(ckpt["config"], dict) else None
     if isinstance(model_cfg, dict) and "cell_skip" not in model_cfg:  # written before the option: its weights say
-        model_cfg["cell_skip"] = any(k.startswith("skip.") for k in ckpt["model"])
+        skip = ckpt["model"].get("skip.0.weight")  # (D, C_in, 1, 1)
+        model_cfg["cell_skip"] = "none" if skip is None else "stats" if skip.shape[1] == N_PILLAR_STATS else "pillar"
     return ckpt
 
 

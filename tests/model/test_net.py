@@ -98,8 +98,9 @@ def test_dense_maps_agree_with_the_cell_forward_and_mark_empty_unknown():
     assert not torch.isnan(full.tau).any()
 
 
-@pytest.mark.parametrize("nx,ny,include_empty,cell_skip", [(12, 11, False, False), (11, 12, True, False),
-                                                           (12, 11, False, True), (11, 12, True, True)])
+@pytest.mark.parametrize("nx,ny,include_empty,cell_skip", [(12, 11, False, "none"), (11, 12, True, "none"),
+                                                           (12, 11, False, "pillar"), (11, 12, True, "pillar"),
+                                                           (12, 11, False, "stats"), (11, 12, True, "stats")])
 def test_eval_features_give_the_eval_mode_latents_of_the_training_forward(nx, ny, include_empty, cell_skip):
     batch = _batch(nx, ny)
     torch.manual_seed(0)
@@ -228,3 +229,25 @@ def test_cell_dropout_matches_inverted_dropout_statistics():
     assert torch.equal(drop.eval()(x), x)
     with pytest.raises(ValueError):
         CellDropout(1.0)
+
+
+def test_pillar_stats_are_the_means_and_sigma_of_all_points_from_either_layout():
+    from gsat.bev import pillar_points
+    from gsat.model.net import pillar_stats
+
+    rng = np.random.default_rng(5)
+    grid = Grid(0.0, 0.0, 0.15, 4, 4)
+    pts = np.c_[rng.uniform(0, 0.6, (400, 2)), rng.normal(-0.5, 0.2, 400)].astype(np.float32)
+    pp = pillar_points(pts, grid, max_points=8, seed=0)
+    assert pp.counts.max() == 8  # capped pillars: the statistics still cover all their points
+    counts = torch.from_numpy(pp.counts.astype(np.int64))
+    want = np.c_[-pp.offsets[:, :3], pp.offsets[:, 3]]  # mean x_l, y_l, z and sigma_z [m]
+    cell = pp.cell_index()
+    for p, c in enumerate(cell[:3]):  # against the points themselves
+        ix, iy = divmod(int(c), grid.ny)
+        inside = (np.floor(pts[:, 0] / 0.15) == ix) & (np.floor(pts[:, 1] / 0.15) == iy)
+        np.testing.assert_allclose(want[p, 2:], [pts[inside, 2].mean(), pts[inside, 2].std()], atol=1e-5)
+    padded = pillar_stats(torch.from_numpy(pp.padded().features), counts)
+    compact = pillar_stats(torch.from_numpy(pp.point_features()), counts)
+    np.testing.assert_allclose(padded.numpy(), want, atol=1e-6)
+    np.testing.assert_allclose(compact.numpy(), want, atol=1e-6)

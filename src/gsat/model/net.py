@@ -12,6 +12,19 @@ from gsat.model.backbone import Backbone, Neck, conv_bn_relu, folded_bn, sample_
 from gsat.model.head import TraversabilityHead
 from gsat.model.pillar_encoder import PillarEncoder, linear_cell_index, scatter_to_canvas
 
+CELL_SKIPS = ("none", "pillar", "stats")  # model.cell_skip
+N_PILLAR_STATS = 4  # mean x_l, mean y_l, mean z, sigma_z
+
+
+def pillar_stats(features: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """Per-pillar statistics (P, 4) [mean x_l, mean y_l, mean z, sigma_z] [m] from the point features.
+
+    features: padded (P, M, 7) or the real points (K, 7), pillar-major; every point of a pillar carries its
+    pillar's means (columns 0-2 minus 3-5) and sigma_z (column 6), so the first point of each gives them.
+    """
+    first = features[:, 0] if features.dim() == 3 else features.index_select(0, torch.cumsum(counts, 0) - counts)
+    return torch.cat([first[:, 0:3] - first[:, 3:6], first[:, 6:7]], dim=1)
+
 
 class CellOutput(NamedTuple):
     """Head outputs on the selected cells (training path)."""
@@ -67,15 +80,19 @@ class GSATNet(nn.Module):
         recon_hidden: int = 16,
         dropout: float = 0.2,
         latent_activation: bool = True,
-        cell_skip: bool = False,
+        cell_skip: str = "none",
     ):
         super().__init__()
+        if cell_skip not in CELL_SKIPS:
+            raise ValueError(f"cell_skip must be one of {', '.join(CELL_SKIPS)}, got {cell_skip!r}")
+        self.cell_skip = cell_skip
         self.nx, self.ny = int(nx), int(ny)
         self.latent_dim = latent_dim
         self.pillar_encoder = PillarEncoder(in_features, pillar_channels)
         self.backbone = Backbone(pillar_channels, backbone_channels)
         self.neck = Neck(backbone_channels, feature_dim)
-        self.skip = conv_bn_relu(pillar_channels, feature_dim, kernel=1) if cell_skip else None
+        skip_in = {"pillar": pillar_channels, "stats": N_PILLAR_STATS}.get(cell_skip)
+        self.skip = None if skip_in is None else conv_bn_relu(skip_in, feature_dim, kernel=1)
         self.head = TraversabilityHead(
             feature_dim, encoder_hidden, latent_dim, recon_hidden, dropout, latent_activation
         )
@@ -84,13 +101,26 @@ class GSATNet(nn.Module):
         self, features: torch.Tensor, coords: torch.Tensor, counts: torch.Tensor, batch_size: int
     ) -> torch.Tensor:
         """q (B, D, nx, ny) from pillars: features (P, M, 7), coords (P, 3) [b, ix, iy], counts (P,)."""
-        return self.pillar_feature_map(self.pillar_encoder(features, counts), coords, batch_size)
+        return self.pillar_feature_map(self.pillar_encoder(features, counts), coords, batch_size,
+                                       self.skip_input(features, counts))
 
-    def pillar_feature_map(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int) -> torch.Tensor:
-        """q (B, D, nx, ny) from pillar features (P, C) at coords (P, 3): canvas -> backbone -> neck."""
+    def skip_input(self, features: torch.Tensor, counts: torch.Tensor) -> torch.Tensor | None:
+        """The per-pillar input (P, 4) of the `stats` skip (None otherwise): `pillar_stats` of the points."""
+        return pillar_stats(features, counts) if self.cell_skip == "stats" else None
+
+    def pillar_feature_map(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int,
+                           skip_in: torch.Tensor | None = None) -> torch.Tensor:
+        """q (B, D, nx, ny) from pillar features (P, C) at coords (P, 3): canvas -> backbone -> neck (+ skip).
+
+        skip_in (P, 4): the `stats` skip's input (`skip_input`); the `pillar` skip reads the canvas itself.
+        """
         canvas = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny)
         q = self.neck(self.backbone(canvas), self.nx, self.ny)  # (B, D, nx, ny)
-        return q if self.skip is None else q + self.skip(canvas)
+        if self.skip is None:
+            return q
+        if self.cell_skip == "stats":
+            canvas = scatter_to_canvas(skip_in, coords, batch_size, self.nx, self.ny)  # (B, 4, nx, ny)
+        return q + self.skip(canvas)
 
     def gather_cells(self, q: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """Per-cell features (N, D) of q (B, D, nx, ny) at cells (N, 3)."""
@@ -116,11 +146,12 @@ class GSATNet(nn.Module):
         pillar encoder's max over the points is shared, the rest runs once more (`eval_cell_latents`).
         """
         pillar_eval = None
+        skip_in = self.skip_input(features, counts)  # (P, 4) or None
         if eval_features:
             pillar, pillar_eval = self.pillar_encoder(features, counts, with_eval=True)  # (P, C) each
-            q_map = self.pillar_feature_map(pillar, coords, batch_size)  # (B, D, nx, ny)
         else:
-            q_map = self.feature_map(features, coords, counts, batch_size)  # (B, D, nx, ny)
+            pillar = self.pillar_encoder(features, counts)  # (P, C)
+        q_map = self.pillar_feature_map(pillar, coords, batch_size, skip_in)  # (B, D, nx, ny)
         if include_empty:
             cells = all_cells(batch_size, self.nx, self.ny, features.device)  # (B*nx*ny, 3)
             occupied = torch.zeros(len(cells), dtype=torch.bool, device=features.device)
@@ -134,13 +165,14 @@ class GSATNet(nn.Module):
             rows = recon_where[cells[:, 0], cells[:, 1], cells[:, 2]]  # (N,)
             rows[:2] = True  # the branch's batch norm needs >= 2 rows in training (and NaNs on none); no sync
         z, tau, recon = self.head(q, rows)
-        z_eval = None if pillar_eval is None else self.eval_cell_latents(pillar_eval, coords, batch_size, cells)
+        z_eval = None if pillar_eval is None else self.eval_cell_latents(pillar_eval, coords, batch_size, cells,
+                                                                              skip_in)
         return CellOutput(q=q, latent=z, tau=tau, recon=recon, cells=cells, occupied=occupied, recon_rows=rows,
                           latent_eval=z_eval)
 
     @torch.inference_mode()
     def eval_cell_latents(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int,
-                          cells: torch.Tensor) -> torch.Tensor:
+                          cells: torch.Tensor, skip_in: torch.Tensor | None = None) -> torch.Tensor:
         """Latents z (N, L) at cells (N, 3) of the network in eval mode, from eval-mode pillar features (P, C).
 
         = `dense_maps(...).latent` at the cells (within float rounding) in any module mode: every BN is
@@ -164,7 +196,9 @@ class GSATNet(nn.Module):
         hidden = torch.addmm(b, q, w.t()).view(bsz, h, w_, -1).permute(0, 3, 1, 2)  # (B, H, h, w) channels_last
         hidden = sample_aligned(hidden, cells)  # (N, H) the x2 bilinear sample
         if self.skip is not None:  # + the head's first layer of the skip at the cells (no bias: it is in hidden)
-            rows = canvas.permute(0, 2, 3, 1).reshape(-1, canvas.shape[1])  # (B*nx*ny, C) a view
+            if self.cell_skip == "stats":
+                canvas = scatter_to_canvas(skip_in, coords, batch_size, self.nx, self.ny)  # (B, 4, nx, ny)
+            rows = canvas.permute(0, 2, 3, 1).reshape(-1, canvas.shape[1])  # (B*nx*ny, C_skip) a view
             w_s, b_s = folded_bn(self.skip[0].weight, None, self.skip[1])  # (D, C, 1, 1), (D,)
             skip = torch.relu_(torch.addmm(b_s, rows.index_select(0, linear_cell_index(cells, self.nx, self.ny)),
                                            w_s[:, :, 0, 0].t()))  # (N, D)
