@@ -148,11 +148,11 @@ class FusedGSATNet(nn.Module):
         self.register_buffer("cell_weight_quarter_t", quarter.t().contiguous())  # (D, H)
         self.register_buffer("cell_bias_quarter", 0.25 * self.cell_linear.bias.detach())  # (H,)
         # Full-resolution skip (model.cell_skip): q += ReLU(W_s v + b_s) of the pillar's own features or statistics
-        # v; its share of the head's first layer (H, D) is added per cell after the x2 sampling (no bias).
+        # v (0 on empty cells); its share of the head's first layer (H, D) is added per cell after the x2 sampling.
         self.has_skip, self.cell_skip = net.skip is not None, net.cell_skip
         if self.has_skip:
-            w_s, b_s = folded_bn(net.skip[0].weight.detach(), None, net.skip[1])  # (D, C, 1, 1), (D,)
-            self.register_buffer("skip_weight_t", w_s[:, :, 0, 0].t().contiguous())  # (C, D)
+            w_s, b_s = folded_bn(net.skip[0].weight.detach(), None, net.skip[1])  # (D, C_skip), (D,)
+            self.register_buffer("skip_weight_t", w_s.t().contiguous())  # (C_skip, D)
             self.register_buffer("skip_bias", b_s.detach().clone())  # (D,)
             self.register_buffer("skip_cell_weight_t", self.cell_linear.weight.detach()[:, :, 0, 0].t().contiguous())
         for p in self.parameters():
@@ -299,9 +299,8 @@ class FusedGSATNet(nn.Module):
         else:
             up = upsample_aligned(hidden, nx, ny)  # (B, H, nx, ny)
             h = up.permute(0, 2, 3, 1).reshape(n, up.shape[1])  # (n, H)
-            if self.has_skip:  # every cell's row of the skip's canvas (zeros where empty)
-                skip_canvas = scatter_channels_last(skip_rows, coords, batch_size, nx, ny)
-                h = h + self.skip_hidden(skip_canvas.permute(0, 2, 3, 1).reshape(n, skip_canvas.shape[1]))
+            if self.has_skip:  # at the pillars' cells (0 on empty cells)
+                h = h.index_add(0, lin, self.skip_hidden(skip_rows))
             latent, tau = self.head(h)
             distance = torch.linalg.vector_norm(latent - center, dim=1)
         shape = (batch_size, nx, ny)

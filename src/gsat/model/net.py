@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from gsat.model.backbone import Backbone, Neck, conv_bn_relu, folded_bn, sample_aligned
+from gsat.model.backbone import Backbone, Neck, folded_bn, sample_aligned
 from gsat.model.head import TraversabilityHead
 from gsat.model.pillar_encoder import PillarEncoder, linear_cell_index, scatter_to_canvas
 
@@ -92,7 +92,8 @@ class GSATNet(nn.Module):
         self.backbone = Backbone(pillar_channels, backbone_channels)
         self.neck = Neck(backbone_channels, feature_dim)
         skip_in = {"pillar": pillar_channels, "stats": N_PILLAR_STATS}.get(cell_skip)
-        self.skip = None if skip_in is None else conv_bn_relu(skip_in, feature_dim, kernel=1)
+        self.skip = None if skip_in is None else nn.Sequential(  # per pillar: Linear + BN over pillars + ReLU
+            nn.Linear(skip_in, feature_dim, bias=False), nn.BatchNorm1d(feature_dim), nn.ReLU())
         self.head = TraversabilityHead(
             feature_dim, encoder_hidden, latent_dim, recon_hidden, dropout, latent_activation
         )
@@ -101,26 +102,30 @@ class GSATNet(nn.Module):
         self, features: torch.Tensor, coords: torch.Tensor, counts: torch.Tensor, batch_size: int
     ) -> torch.Tensor:
         """q (B, D, nx, ny) from pillars: features (P, M, 7), coords (P, 3) [b, ix, iy], counts (P,)."""
-        return self.pillar_feature_map(self.pillar_encoder(features, counts), coords, batch_size,
-                                       self.skip_input(features, counts))
+        pillar = self.pillar_encoder(features, counts)  # (P, C)
+        return self.pillar_feature_map(pillar, coords, batch_size, self.skip_rows(pillar, features, counts))
 
-    def skip_input(self, features: torch.Tensor, counts: torch.Tensor) -> torch.Tensor | None:
-        """The per-pillar input (P, 4) of the `stats` skip (None otherwise): `pillar_stats` of the points."""
-        return pillar_stats(features, counts) if self.cell_skip == "stats" else None
+    def skip_rows(self, pillar: torch.Tensor, features: torch.Tensor, counts: torch.Tensor) -> torch.Tensor | None:
+        """The skip's per-pillar input: pillar features (P, C), `pillar_stats` (P, 4), or None without a skip."""
+        if self.cell_skip == "stats":
+            return pillar_stats(features, counts)
+        return pillar if self.cell_skip == "pillar" else None
 
     def pillar_feature_map(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int,
-                           skip_in: torch.Tensor | None = None) -> torch.Tensor:
+                           skip_rows: torch.Tensor | None = None) -> torch.Tensor:
         """q (B, D, nx, ny) from pillar features (P, C) at coords (P, 3): canvas -> backbone -> neck (+ skip).
 
-        skip_in (P, 4): the `stats` skip's input (`skip_input`); the `pillar` skip reads the canvas itself.
+        skip_rows: the skip's input (`skip_rows`); its output is added at the pillars' cells (0 on empty cells).
         """
-        canvas = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny)
-        q = self.neck(self.backbone(canvas), self.nx, self.ny)  # (B, D, nx, ny)
+        q = self.backbone_map(pillar, coords, batch_size)
         if self.skip is None:
             return q
-        if self.cell_skip == "stats":
-            canvas = scatter_to_canvas(skip_in, coords, batch_size, self.nx, self.ny)  # (B, 4, nx, ny)
-        return q + self.skip(canvas)
+        return q + scatter_to_canvas(self.skip(skip_rows), coords, batch_size, self.nx, self.ny)
+
+    def backbone_map(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int) -> torch.Tensor:
+        """The backbone and neck's q (B, D, nx, ny) of pillar features (P, C) at coords (P, 3), without the skip."""
+        canvas = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny)
+        return self.neck(self.backbone(canvas), self.nx, self.ny)  # (B, D, nx, ny)
 
     def gather_cells(self, q: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """Per-cell features (N, D) of q (B, D, nx, ny) at cells (N, 3)."""
@@ -146,12 +151,11 @@ class GSATNet(nn.Module):
         pillar encoder's max over the points is shared, the rest runs once more (`eval_cell_latents`).
         """
         pillar_eval = None
-        skip_in = self.skip_input(features, counts)  # (P, 4) or None
         if eval_features:
             pillar, pillar_eval = self.pillar_encoder(features, counts, with_eval=True)  # (P, C) each
         else:
             pillar = self.pillar_encoder(features, counts)  # (P, C)
-        q_map = self.pillar_feature_map(pillar, coords, batch_size, skip_in)  # (B, D, nx, ny)
+        q_map = self.backbone_map(pillar, coords, batch_size)  # (B, D, nx, ny) without the skip
         if include_empty:
             cells = all_cells(batch_size, self.nx, self.ny, features.device)  # (B*nx*ny, 3)
             occupied = torch.zeros(len(cells), dtype=torch.bool, device=features.device)
@@ -160,20 +164,28 @@ class GSATNet(nn.Module):
             cells = coords  # (P, 3): pillars are unique per cell
             occupied = torch.ones(len(cells), dtype=torch.bool, device=features.device)
         q = self.gather_cells(q_map, cells)  # (N, D)
+        if self.skip is not None:  # added per pillar: its BN normalises over the pillars only
+            skip = self.skip(self.skip_rows(pillar, features, counts))  # (P, D)
+            q = q.index_add(0, linear_cell_index(coords, self.nx, self.ny), skip) if include_empty else q + skip
         rows = None
         if recon_where is not None:
             rows = recon_where[cells[:, 0], cells[:, 1], cells[:, 2]]  # (N,)
             rows[:2] = True  # the branch's batch norm needs >= 2 rows in training (and NaNs on none); no sync
         z, tau, recon = self.head(q, rows)
-        z_eval = None if pillar_eval is None else self.eval_cell_latents(pillar_eval, coords, batch_size, cells,
-                                                                              skip_in)
+        z_eval = None
+        if pillar_eval is not None:
+            z_eval = self.eval_cell_latents(pillar_eval, coords, batch_size, cells, include_empty,
+                                            self.skip_rows(pillar_eval, features, counts))
         return CellOutput(q=q, latent=z, tau=tau, recon=recon, cells=cells, occupied=occupied, recon_rows=rows,
                           latent_eval=z_eval)
 
     @torch.inference_mode()
-    def eval_cell_latents(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int,
-                          cells: torch.Tensor, skip_in: torch.Tensor | None = None) -> torch.Tensor:
+    def eval_cell_latents(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int, cells: torch.Tensor,
+                          include_empty: bool = False, skip_rows: torch.Tensor | None = None) -> torch.Tensor:
         """Latents z (N, L) at cells (N, 3) of the network in eval mode, from eval-mode pillar features (P, C).
+
+        cells: the pillars' own coords, or with include_empty every cell in linear-index order (`all_cells`);
+        skip_rows: the skip's input from the eval-mode pillar features (`skip_rows`).
 
         = `dense_maps(...).latent` at the cells (within float rounding) in any module mode: every BN is
         folded into the conv or linear before it (running statistics), dropout is off, and the neck's 1x1
@@ -182,7 +194,7 @@ class GSATNet(nn.Module):
         share of that layer per cell. No module state is read but weights and running statistics; nothing
         is written.
         """
-        x = canvas = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny) channels_last
+        x = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny) channels_last
         for block in self.backbone.layers:
             conv = block[0]
             w, b = folded_bn(conv.weight, None, block[1])
@@ -195,14 +207,13 @@ class GSATNet(nn.Module):
         w, b = folded_bn(first[0].weight, first[0].bias, first[1])  # (H, D), (H,)
         hidden = torch.addmm(b, q, w.t()).view(bsz, h, w_, -1).permute(0, 3, 1, 2)  # (B, H, h, w) channels_last
         hidden = sample_aligned(hidden, cells)  # (N, H) the x2 bilinear sample
-        if self.skip is not None:  # + the head's first layer of the skip at the cells (no bias: it is in hidden)
-            if self.cell_skip == "stats":
-                canvas = scatter_to_canvas(skip_in, coords, batch_size, self.nx, self.ny)  # (B, 4, nx, ny)
-            rows = canvas.permute(0, 2, 3, 1).reshape(-1, canvas.shape[1])  # (B*nx*ny, C_skip) a view
-            w_s, b_s = folded_bn(self.skip[0].weight, None, self.skip[1])  # (D, C, 1, 1), (D,)
-            skip = torch.relu_(torch.addmm(b_s, rows.index_select(0, linear_cell_index(cells, self.nx, self.ny)),
-                                           w_s[:, :, 0, 0].t()))  # (N, D)
-            hidden = hidden + skip @ w.t()
+        if self.skip is not None:  # + the head's first layer of the skip at the pillars (no bias: it is in hidden)
+            w_s, b_s = folded_bn(self.skip[0].weight, None, self.skip[1])  # (D, C_skip), (D,)
+            skip = torch.relu_(torch.addmm(b_s, skip_rows, w_s.t())) @ w.t()  # (P, H)
+            if include_empty:
+                hidden = hidden.index_add_(0, linear_cell_index(coords, self.nx, self.ny), skip)
+            else:
+                hidden = hidden + skip
         return self.head.encoder[1](torch.relu_(hidden))  # (N, L)
 
     def dense_maps(
