@@ -151,7 +151,7 @@ class FusedGSATNet(nn.Module):
         # v (0 on empty cells); its share of the head's first layer (H, D) is added per cell after the x2 sampling.
         self.has_skip, self.cell_skip = net.skip is not None, net.cell_skip
         if self.has_skip:
-            w_s, b_s = folded_bn(net.skip[0].weight.detach(), None, net.skip[1])  # (D, C_skip), (D,)
+            w_s, b_s = folded_bn(net.skip.linear.weight.detach(), None, net.skip.bn)  # (D, C_skip), (D,)
             self.register_buffer("skip_weight_t", w_s.t().contiguous())  # (C_skip, D)
             self.register_buffer("skip_bias", b_s.detach().clone())  # (D,)
             self.register_buffer("skip_cell_weight_t", self.cell_linear.weight.detach()[:, :, 0, 0].t().contiguous())

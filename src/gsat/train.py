@@ -247,7 +247,7 @@ def load_checkpoint(path: Path) -> dict:
         raise DataError(f"{path}: not a gsat checkpoint (lacks {', '.join(sorted(missing))})")
     model_cfg = ckpt["config"].get("model") if isinstance(ckpt["config"], dict) else None
     if isinstance(model_cfg, dict) and "cell_skip" not in model_cfg:  # written before the option: its weights say
-        skip = ckpt["model"].get("skip.0.weight")  # (D, C_in, 1, 1)
+        skip = ckpt["model"].get("skip.linear.weight")  # (D, C_in)
         model_cfg["cell_skip"] = "none" if skip is None else "stats" if skip.shape[1] == N_PILLAR_STATS else "pillar"
     return ckpt
 

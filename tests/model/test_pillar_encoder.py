@@ -110,3 +110,26 @@ def test_with_eval_gives_the_training_output_and_what_eval_mode_gives_after_the_
     twin.eval()  # running statistics as this step left them
     torch.testing.assert_close(out_eval, twin(features, counts), atol=1e-6, rtol=1e-5)
     assert not torch.allclose(out_eval, out)  # batch and running statistics differ
+
+
+def test_pillar_skip_equals_linear_batch_norm_relu_in_values_gradients_and_statistics():
+    from gsat.model.pillar_encoder import PillarSkip
+
+    torch.manual_seed(3)
+    skip = PillarSkip(4, 8)
+    skip.bn.weight.data.uniform_(-1.0, 1.5)  # negative scales too
+    skip.bn.bias.data.uniform_(-0.5, 0.5)
+    ref = torch.nn.Sequential(torch.nn.Linear(4, 8, bias=False), torch.nn.BatchNorm1d(8), torch.nn.ReLU())
+    ref.load_state_dict({"0.weight": skip.linear.weight, **{f"1.{k}": v for k, v in skip.bn.state_dict().items()}})
+    rows = torch.randn(500, 4) * torch.tensor([0.05, 0.05, 0.4, 0.2]) + torch.tensor([0.0, 0.0, -0.5, 0.1])
+    out, want = skip(rows), ref(rows)
+    torch.testing.assert_close(out, want, atol=1e-5, rtol=1e-5)
+    g = torch.randn_like(out)
+    (out * g).sum().backward()
+    (want * g).sum().backward()
+    torch.testing.assert_close(skip.linear.weight.grad, ref[0].weight.grad, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(skip.bn.weight.grad, ref[1].weight.grad, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(skip.bn.running_var, ref[1].running_var, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(skip.bn.running_mean, ref[1].running_mean, atol=1e-6, rtol=1e-5)
+    skip.eval(), ref.eval()
+    torch.testing.assert_close(skip(rows), ref(rows), atol=1e-5, rtol=1e-5)

@@ -10,7 +10,7 @@ from torch import nn
 
 from gsat.model.backbone import Backbone, Neck, folded_bn, sample_aligned
 from gsat.model.head import TraversabilityHead
-from gsat.model.pillar_encoder import PillarEncoder, linear_cell_index, scatter_to_canvas
+from gsat.model.pillar_encoder import PillarEncoder, PillarSkip, linear_cell_index, scatter_to_canvas
 
 CELL_SKIPS = ("none", "pillar", "stats")  # model.cell_skip
 N_PILLAR_STATS = 4  # mean x_l, mean y_l, mean z, sigma_z
@@ -92,8 +92,7 @@ class GSATNet(nn.Module):
         self.backbone = Backbone(pillar_channels, backbone_channels)
         self.neck = Neck(backbone_channels, feature_dim)
         skip_in = {"pillar": pillar_channels, "stats": N_PILLAR_STATS}.get(cell_skip)
-        self.skip = None if skip_in is None else nn.Sequential(  # per pillar: Linear + BN over pillars + ReLU
-            nn.Linear(skip_in, feature_dim, bias=False), nn.BatchNorm1d(feature_dim), nn.ReLU())
+        self.skip = None if skip_in is None else PillarSkip(skip_in, feature_dim)  # Linear, BN over pillars, ReLU
         self.head = TraversabilityHead(
             feature_dim, encoder_hidden, latent_dim, recon_hidden, dropout, latent_activation
         )
@@ -164,8 +163,9 @@ class GSATNet(nn.Module):
             cells = coords  # (P, 3): pillars are unique per cell
             occupied = torch.ones(len(cells), dtype=torch.bool, device=features.device)
         q = self.gather_cells(q_map, cells)  # (N, D)
+        skip_rows = self.skip_rows(pillar, features, counts)  # (P, C_skip) or None
         if self.skip is not None:  # added per pillar: its BN normalises over the pillars only
-            skip = self.skip(self.skip_rows(pillar, features, counts))  # (P, D)
+            skip = self.skip(skip_rows)  # (P, D)
             q = q.index_add(0, linear_cell_index(coords, self.nx, self.ny), skip) if include_empty else q + skip
         rows = None
         if recon_where is not None:
@@ -174,8 +174,8 @@ class GSATNet(nn.Module):
         z, tau, recon = self.head(q, rows)
         z_eval = None
         if pillar_eval is not None:
-            z_eval = self.eval_cell_latents(pillar_eval, coords, batch_size, cells, include_empty,
-                                            self.skip_rows(pillar_eval, features, counts))
+            eval_rows = skip_rows if self.cell_skip == "stats" else self.skip_rows(pillar_eval, features, counts)
+            z_eval = self.eval_cell_latents(pillar_eval, coords, batch_size, cells, include_empty, eval_rows)
         return CellOutput(q=q, latent=z, tau=tau, recon=recon, cells=cells, occupied=occupied, recon_rows=rows,
                           latent_eval=z_eval)
 
@@ -208,7 +208,7 @@ class GSATNet(nn.Module):
         hidden = torch.addmm(b, q, w.t()).view(bsz, h, w_, -1).permute(0, 3, 1, 2)  # (B, H, h, w) channels_last
         hidden = sample_aligned(hidden, cells)  # (N, H) the x2 bilinear sample
         if self.skip is not None:  # + the head's first layer of the skip at the pillars (no bias: it is in hidden)
-            w_s, b_s = folded_bn(self.skip[0].weight, None, self.skip[1])  # (D, C_skip), (D,)
+            w_s, b_s = folded_bn(self.skip.linear.weight, None, self.skip.bn)  # (D, C_skip), (D,)
             skip = torch.relu_(torch.addmm(b_s, skip_rows, w_s.t())) @ w.t()  # (P, H)
             if include_empty:
                 hidden = hidden.index_add_(0, linear_cell_index(coords, self.nx, self.ny), skip)

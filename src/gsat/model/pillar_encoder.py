@@ -17,6 +17,53 @@ def exporting() -> bool:
     return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
 
 
+def update_running_stats(bn: nn.BatchNorm1d, mean: torch.Tensor, var: torch.Tensor, n: int) -> None:
+    """BatchNorm1d's update of running mean / unbiased variance from batch moments (momentum, or cumulative)."""
+    with torch.no_grad():
+        bn.num_batches_tracked += 1
+        f = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
+        unbiased = var * (n / max(n - 1, 1))
+        bn.running_mean.mul_(1.0 - f).add_(mean.to(bn.running_mean.dtype), alpha=f)
+        bn.running_var.mul_(1.0 - f).add_(unbiased.to(bn.running_var.dtype), alpha=f)
+
+
+def linear_bn_affine(x: torch.Tensor, weight: torch.Tensor, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel scale and shift (C,) with BN(x W^T) = (x W^T) * scale + shift, for data rows x (N, F), W (C, F).
+
+    In training mode the batch statistics come from the F x F moments of x (mean W m, variance diag(W S W^T)),
+    with BatchNorm1d's running-statistics update: the same values and gradients (to W and the BN affine; x
+    is data, no grad) as BN on the N x C products, without a pass over them. Eval mode: running statistics.
+    """
+    if bn.training or not bn.track_running_stats or bn.running_mean is None:
+        xd = x.detach().float()
+        m = xd.mean(dim=0)  # (F,)
+        xc = xd - m
+        cov = xc.T @ xc / max(len(xd), 1)  # (F, F) population covariance
+        mean = weight @ m  # (C,)
+        var = ((weight @ cov) * weight).sum(dim=1).clamp(min=0.0)  # (C,) = diag(W cov W^T)
+        if bn.training and bn.track_running_stats:
+            update_running_stats(bn, mean.detach(), var.detach(), len(xd))
+    else:
+        mean, var = bn.running_mean, bn.running_var
+    scale = bn.weight.float() / torch.sqrt(var + bn.eps)  # (C,)
+    return scale, bn.bias.float() - mean * scale
+
+
+class PillarSkip(nn.Module):
+    """ReLU(BN(W v)) per pillar of its input rows v (P, F) (`model.cell_skip`), BN by `linear_bn_affine`."""
+
+    def __init__(self, in_features: int, channels: int):
+        super().__init__()
+        self.linear = nn.Linear(in_features, channels, bias=False)
+        self.bn = nn.BatchNorm1d(channels)
+
+    def forward(self, rows: torch.Tensor) -> torch.Tensor:
+        """(P, F) -> (P, C); one (P, F) x (F, C) product, the BN statistics from the F x F moments."""
+        w = self.linear.weight.float()  # (C, F)
+        scale, shift = linear_bn_affine(rows, w, self.bn)
+        return torch.relu(torch.addmm(shift, rows.float(), (w * scale[:, None]).T))  # (P, C)
+
+
 class PillarEncoder(nn.Module):
     """Per-point 1x1 conv 7 -> C, BN, ReLU, then max over the pillar's points; padding is masked.
 
@@ -62,19 +109,7 @@ class PillarEncoder(nn.Module):
         """
         bn = self.bn
         w = self.linear.weight.float()  # (C, 7)
-        if bn.training or not bn.track_running_stats or bn.running_mean is None:
-            x = real.detach().float()
-            m = x.mean(dim=0)  # (7,)
-            xc = x - m
-            cov = xc.T @ xc / max(len(x), 1)  # (7, 7) population covariance
-            mean = w @ m  # (C,)
-            var = ((w @ cov) * w).sum(dim=1).clamp(min=0.0)  # (C,) = diag(W cov W^T)
-            if bn.training and bn.track_running_stats:
-                self._update_running_stats(mean.detach(), var.detach(), len(x))
-        else:
-            mean, var = bn.running_mean, bn.running_var
-        scale = bn.weight.float() / torch.sqrt(var + bn.eps)  # (C,)
-        shift = bn.bias.float() - mean * scale  # (C,)
+        scale, shift = linear_bn_affine(real, w, bn)  # (C,) each
         # Segments = pillars (counts >= 1 each): ~3x faster fwd+bwd on CPU than scatter_reduce amax.
         sign = torch.where(scale >= 0, 1.0, -1.0).detach()  # (C,): max of W x, or of -W x where scale < 0
         t = real.float() @ (w * sign[:, None]).T  # (K, C) sign * W x; float32 for the reduction under autocast
@@ -89,16 +124,6 @@ class PillarEncoder(nn.Module):
             shift_e = bn.bias.float() - bn.running_mean.float() * scale_e
             out_eval = torch.relu(best.detach() * (scale_e * sign) + shift_e)  # (P, C)
         return out, out_eval
-
-    @torch.no_grad()
-    def _update_running_stats(self, mean: torch.Tensor, var: torch.Tensor, n: int) -> None:
-        """BatchNorm1d's update of running mean / unbiased variance (momentum, or cumulative with None)."""
-        bn = self.bn
-        bn.num_batches_tracked += 1
-        f = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
-        unbiased = var * (n / max(n - 1, 1))
-        bn.running_mean.mul_(1.0 - f).add_(mean.to(bn.running_mean.dtype), alpha=f)
-        bn.running_var.mul_(1.0 - f).add_(unbiased.to(bn.running_var.dtype), alpha=f)
 
     def forward_dense(self, features: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
         """Export path, eval mode only: all (P, M) slots through BN, padding zeroed before the max."""
