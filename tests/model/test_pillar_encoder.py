@@ -133,3 +133,18 @@ def test_pillar_skip_equals_linear_batch_norm_relu_in_values_gradients_and_stati
     torch.testing.assert_close(skip.bn.running_mean, ref[1].running_mean, atol=1e-6, rtol=1e-5)
     skip.eval(), ref.eval()
     torch.testing.assert_close(skip(rows), ref(rows), atol=1e-5, rtol=1e-5)
+
+
+def test_pillar_skip_passes_batch_norm_gradients_to_rows_that_carry_one():
+    from gsat.model.pillar_encoder import PillarSkip
+
+    torch.manual_seed(4)
+    skip = PillarSkip(6, 8)
+    ref = torch.nn.Sequential(torch.nn.Linear(6, 8, bias=False), torch.nn.BatchNorm1d(8), torch.nn.ReLU())
+    ref.load_state_dict({"0.weight": skip.linear.weight, **{f"1.{k}": v for k, v in skip.bn.state_dict().items()}})
+    rows = torch.randn(300, 6, requires_grad=True)
+    rows_ref = rows.detach().clone().requires_grad_(True)
+    g = torch.randn(300, 8)
+    (skip(rows) * g).sum().backward()
+    (ref(rows_ref) * g).sum().backward()
+    torch.testing.assert_close(rows.grad, rows_ref.grad, atol=1e-5, rtol=1e-4)  # through the batch statistics too

@@ -58,7 +58,13 @@ class PillarSkip(nn.Module):
         self.bn = nn.BatchNorm1d(channels)
 
     def forward(self, rows: torch.Tensor) -> torch.Tensor:
-        """(P, F) -> (P, C); one (P, F) x (F, C) product, the BN statistics from the F x F moments."""
+        """(P, F) -> (P, C); one (P, F) x (F, C) product, the BN statistics from the F x F moments.
+
+        Rows that carry a gradient (the `pillar` skip's pillar features) take the plain Linear + BN path,
+        whose gradient also flows through the batch statistics to them.
+        """
+        if rows.requires_grad and self.bn.training:
+            return torch.relu(self.bn(self.linear(rows)))
         w = self.linear.weight.float()  # (C, F)
         scale, shift = linear_bn_affine(rows, w, self.bn)
         return torch.relu(torch.addmm(shift, rows.float(), (w * scale[:, None]).T))  # (P, C)
