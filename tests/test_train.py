@@ -309,24 +309,20 @@ def test_frozen_bn_trains_the_features_on_running_statistics_recalibrated_before
         assert not torch.equal(net.head.latent_bn.running_mean, head_before)
 
 
-@pytest.mark.parametrize("cell_skip", ["none", "pillar", "stats"])
-def test_checkpoints_written_before_the_cell_skip_option_load_with_their_layout(tmp_path, cell_skip):
+def test_checkpoints_written_before_the_cell_skip_option_load_with_the_authors_layout(tmp_path):
     from dataclasses import asdict
 
     from gsat.bev import Grid
 
     cfg = Config()
-    cfg.model.cell_skip = cell_skip
     grid = Grid.centered(3.0, 3.0, 0.15)
     net = build_model(cfg.model, grid.nx, grid.ny)
     sphere = Hypersphere(cfg.model.latent_dim)
     sphere.update_center(torch.zeros(cfg.model.latent_dim), 0)
     sphere.update_radius(1.0)
     old = config_to_dict(cfg)
-    del old["model"]["cell_skip"]  # as an older gsat wrote it
+    del old["model"]["cell_skip"]  # as an older gsat wrote it: no skip existed, the config default applies
     torch.save({"model": net.state_dict(), "hypersphere": sphere.state_dict(), "config": old, "grid": asdict(grid),
                 "epoch": 0}, tmp_path / "old.pt")
-    ckpt = load_checkpoint(tmp_path / "old.pt")
-    assert ckpt["config"]["model"]["cell_skip"] == cell_skip
-    loaded, _ = model_from_checkpoint(ckpt)
-    assert loaded.cell_skip == cell_skip and (loaded.skip is None) == (cell_skip == "none")
+    loaded, _ = model_from_checkpoint(load_checkpoint(tmp_path / "old.pt"))
+    assert loaded.cell_skip == "none" and loaded.skip is None

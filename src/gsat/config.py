@@ -64,8 +64,8 @@ class ModelConfig:
     recon_hidden: int = 16
     dropout: float = 0.2
     latent_activation: bool = True  # branches read BN + ReLU + dropout of z (authors' layout), else z itself
-    # q += 1x1 conv + BN + ReLU at full resolution (not in the paper): none | pillar (the pillar canvas) | stats
-    # (each pillar's mean x_l, y_l, z and sigma_z)
+    # q += a per-pillar Linear + BN + ReLU at full resolution (not in the paper): none | pillar (the pillar
+    # features) | stats (each pillar's mean x_l, y_l, z and sigma_z); 0 on empty cells
     cell_skip: str = "none"
     empty_cells_unknown: bool = True  # maps mark cells without points unknown
 

@@ -72,7 +72,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 from gsat.bev import Grid, Pillars
 from gsat.model.backbone import folded_bn, sample_aligned, upsample_aligned
-from gsat.model.net import DenseMaps, GSATInference, GSATNet, pillar_stats
+from gsat.model.net import DenseMaps, GSATInference, GSATNet, pillar_stats, pillar_stats_from_offsets
 from gsat.model.pillar_encoder import exporting, linear_cell_index
 
 log = logging.getLogger(__name__)
@@ -147,10 +147,10 @@ class FusedGSATNet(nn.Module):
         quarter = 0.25 * self.cell_linear.weight.detach()[:, :, 0, 0]  # (H, D): / 4 of the 4-tap mean folded in
         self.register_buffer("cell_weight_quarter_t", quarter.t().contiguous())  # (D, H)
         self.register_buffer("cell_bias_quarter", 0.25 * self.cell_linear.bias.detach())  # (H,)
-        # Full-resolution skip (model.cell_skip): q += ReLU(W_s v + b_s) of the pillar's own features or statistics
-        # v (0 on empty cells); its share of the head's first layer (H, D) is added per cell after the x2 sampling.
-        self.has_skip, self.cell_skip = net.skip is not None, net.cell_skip
-        if self.has_skip:
+        # Per-pillar skip (model.cell_skip): q += ReLU(W_s v + b_s) of the pillar's own features or statistics v
+        # (0 on empty cells); its share of the head's first layer (H, D) is added per cell after the x2 sampling.
+        self.cell_skip = net.cell_skip
+        if net.skip is not None:
             w_s, b_s = folded_bn(net.skip.linear.weight.detach(), None, net.skip.bn)  # (D, C_skip), (D,)
             self.register_buffer("skip_weight_t", w_s.t().contiguous())  # (C_skip, D)
             self.register_buffer("skip_bias", b_s.detach().clone())  # (D,)
@@ -220,13 +220,12 @@ class FusedGSATNet(nn.Module):
         taps = self.upsample_taps(h, w).to(cells.device).index_select(1, cells)  # (4, P) stride-2 rows
         v = hidden.index_select(0, taps.reshape(-1)).view(4, -1, hidden.shape[1])  # (4, P, H)
         h = v.sum(dim=0)  # (P, H) the x2 bilinear sample of `sample_aligned`
-        if self.has_skip:
-            if self.cell_skip == "stats":
-                if offsets is None:
-                    raise ValueError("cell_outputs: model.cell_skip=stats needs the pillars' offsets (P, 4)")
-                h = h + self.skip_hidden(torch.cat([-offsets[:, :3], offsets[:, 3:4]], dim=1))  # pillar_stats
-            else:
-                h = h + self.skip_hidden(pillar)
+        if self.cell_skip == "stats":
+            if offsets is None:
+                raise ValueError("cell_outputs: model.cell_skip=stats needs the pillars' offsets (P, 4)")
+            h = h + self.skip_hidden(pillar_stats_from_offsets(offsets))
+        elif self.cell_skip == "pillar":
+            h = h + self.skip_hidden(pillar)
         z, tau = self.head(h)  # (P, L), (P,)
         dist = (z - center.to(z.dtype)).square_().sum(dim=1).sqrt_()  # (P,) ||z - o||
         return z, tau, dist
@@ -290,7 +289,7 @@ class FusedGSATNet(nn.Module):
         center = center.to(hidden.dtype)
         if empty_unknown:
             h = sample_aligned(hidden, coords)  # (P, H)
-            z, tau_cells = self.head(h + self.skip_hidden(skip_rows) if self.has_skip else h)  # (P, L), (P,)
+            z, tau_cells = self.head(h if self.cell_skip == "none" else h + self.skip_hidden(skip_rows))
             nan = float("nan")
             latent = torch.full((n, self.latent_dim), nan, dtype=z.dtype, device=z.device).index_put((lin,), z)
             tau = torch.full((n,), nan, dtype=z.dtype, device=z.device).index_put((lin,), tau_cells)
@@ -299,7 +298,7 @@ class FusedGSATNet(nn.Module):
         else:
             up = upsample_aligned(hidden, nx, ny)  # (B, H, nx, ny)
             h = up.permute(0, 2, 3, 1).reshape(n, up.shape[1])  # (n, H)
-            if self.has_skip:  # at the pillars' cells (0 on empty cells)
+            if self.cell_skip != "none":  # at the pillars' cells (0 on empty cells)
                 h = h.index_add(0, lin, self.skip_hidden(skip_rows))
             latent, tau = self.head(h)
             distance = torch.linalg.vector_norm(latent - center, dim=1)

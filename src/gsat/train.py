@@ -58,7 +58,6 @@ from gsat.hypersphere import Hypersphere, SphereStats, hypersphere_params, laten
 from gsat.losses import LossParams, gsat_loss, loss_params
 from gsat.metrics import BinaryAccumulator
 from gsat.model import GSATNet, build_model
-from gsat.model.net import N_PILLAR_STATS
 
 log = logging.getLogger(__name__)
 
@@ -245,10 +244,6 @@ def load_checkpoint(path: Path) -> dict:
     missing = {"model", "hypersphere", "config", "grid", "epoch"} - set(ckpt)
     if missing:
         raise DataError(f"{path}: not a gsat checkpoint (lacks {', '.join(sorted(missing))})")
-    model_cfg = ckpt["config"].get("model") if isinstance(ckpt["config"], dict) else None
-    if isinstance(model_cfg, dict) and "cell_skip" not in model_cfg:  # written before the option: its weights say
-        skip = ckpt["model"].get("skip.linear.weight")  # (D, C_in)
-        model_cfg["cell_skip"] = "none" if skip is None else "stats" if skip.shape[1] == N_PILLAR_STATS else "pillar"
     return ckpt
 
 

@@ -26,6 +26,11 @@ def pillar_stats(features: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
     return torch.cat([first[:, 0:3] - first[:, 3:6], first[:, 6:7]], dim=1)
 
 
+def pillar_stats_from_offsets(offsets: torch.Tensor) -> torch.Tensor:
+    """`pillar_stats` (P, 4) from `PillarPoints.offsets` (P, 4) [-mean x_l, -mean y_l, -mean z, sigma_z]."""
+    return torch.cat([-offsets[:, :3], offsets[:, 3:4]], dim=1)
+
+
 class CellOutput(NamedTuple):
     """Head outputs on the selected cells (training path)."""
 
@@ -190,8 +195,8 @@ class GSATNet(nn.Module):
         = `dense_maps(...).latent` at the cells (within float rounding) in any module mode: every BN is
         folded into the conv or linear before it (running statistics), dropout is off, and the neck's 1x1
         conv and the head's first linear run on the stride-2 map, so only the cells are interpolated
-        (they commute: the x2 bilinear weights sum to one); the full-resolution skip (`cell_skip`) adds its
-        share of that layer per cell. No module state is read but weights and running statistics; nothing
+        (they commute: the x2 bilinear weights sum to one); the per-pillar skip (`cell_skip`) adds its
+        share of that layer at the pillars' cells. No module state is read but weights and running statistics; nothing
         is written.
         """
         x = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny) channels_last
