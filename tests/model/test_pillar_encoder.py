@@ -148,3 +148,33 @@ def test_pillar_skip_passes_batch_norm_gradients_to_rows_that_carry_one():
     (skip(rows) * g).sum().backward()
     (ref(rows_ref) * g).sum().backward()
     torch.testing.assert_close(rows.grad, rows_ref.grad, atol=1e-5, rtol=1e-4)  # through the batch statistics too
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_segment_max_values_and_gradients(ties):
+    """SegmentMax = the max of each segment padded with -inf (amax, which splits the gradient of tied rows
+    evenly) in value and gradient; without ties also = torch.segment_reduce (whose tie rule is not even)."""
+    from gsat.model.pillar_encoder import SegmentMax
+
+    g = torch.Generator().manual_seed(0)
+    lengths = torch.randint(1, 6, (40,), generator=g)
+    rows = torch.randn(int(lengths.sum()), 5, generator=g, dtype=torch.float64)
+    if ties:  # duplicate the first row of every segment with two rows or more
+        first = torch.cumsum(lengths, 0) - lengths
+        two = first[lengths >= 2]
+        rows[two + 1] = rows[two]
+    upstream = torch.randn(len(lengths), 5, generator=g, dtype=torch.float64)
+    a = rows.clone().requires_grad_()
+    ours = SegmentMax.apply(a, lengths)
+    (ours * upstream).sum().backward()
+    b = rows.clone().requires_grad_()
+    mask = point_mask(lengths, int(lengths.max()))  # (P, M)
+    padded = torch.full((*mask.shape, 5), -torch.inf, dtype=torch.float64).masked_scatter(mask[..., None], b)
+    ref = padded.amax(dim=1)  # (P, 5)
+    (ref * upstream).sum().backward()
+    assert torch.equal(ours, ref)
+    torch.testing.assert_close(a.grad, b.grad, rtol=0, atol=1e-12)
+    if not ties:
+        c = rows.clone().requires_grad_()
+        (torch.segment_reduce(c, "max", lengths=lengths, unsafe=True) * upstream).sum().backward()
+        torch.testing.assert_close(a.grad, c.grad, rtol=0, atol=1e-12)

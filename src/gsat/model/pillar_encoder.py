@@ -49,6 +49,38 @@ def linear_bn_affine(x: torch.Tensor, weight: torch.Tensor, bn: nn.BatchNorm1d) 
     return scale, bn.bias.float() - mean * scale
 
 
+class SegmentMax(torch.autograd.Function):
+    """Max over contiguous row segments (K, C) -> (P, C), lengths (P,) >= 1, with a cheaper backward than torch's.
+
+    The gradient of a segment's max goes to the rows equal to it, split evenly among tied rows (as `amax`
+    does; `torch.segment_reduce`'s own backward does not always split it). A mask of those rows is kept from
+    the forward pass, so the backward is one gather and one product (torch's backward of the max was ~10 %
+    of a CPU training step); tie counts are computed only when some segment has a tie (exactly equal rows:
+    duplicate points).
+    """
+
+    @staticmethod
+    def forward(ctx, rows: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        best = torch.segment_reduce(rows, "max", lengths=lengths, unsafe=True)  # (P, C)
+        if ctx.needs_input_grad[0]:
+            owner = torch.repeat_interleave(torch.arange(len(lengths), device=lengths.device), lengths,
+                                            output_size=len(rows))  # (K,) segment of each row
+            hit = rows == best.index_select(0, owner)  # (K, C) rows attaining their segment's max
+            share = None
+            if int(hit.sum()) != best.numel():  # a tie somewhere: split the gradient among the tied rows
+                ties = torch.segment_reduce(hit.to(rows.dtype), "sum", lengths=lengths, unsafe=True)  # (P, C)
+                share = ties.reciprocal()
+            ctx.save_for_backward(hit, owner, share)
+        return best
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        hit, owner, share = ctx.saved_tensors
+        if share is not None:
+            grad = grad * share
+        return grad.index_select(0, owner).mul_(hit), None
+
+
 class PillarSkip(nn.Module):
     """ReLU(BN(W v)) per pillar of its input rows v (P, F) (`model.cell_skip`), BN by `linear_bn_affine`."""
 
@@ -119,7 +151,7 @@ class PillarEncoder(nn.Module):
         # Segments = pillars (counts >= 1 each): ~3x faster fwd+bwd on CPU than scatter_reduce amax.
         sign = torch.where(scale >= 0, 1.0, -1.0).detach()  # (C,): max of W x, or of -W x where scale < 0
         t = real.float() @ (w * sign[:, None]).T  # (K, C) sign * W x; float32 for the reduction under autocast
-        best = torch.segment_reduce(t, "max", lengths=counts, unsafe=True)  # (P, C)
+        best = SegmentMax.apply(t, counts)  # (P, C)
         out = torch.relu(best * (scale * sign) + shift)  # (P, C); scale * sign = |scale|
         if not with_eval:
             return out
