@@ -128,13 +128,20 @@ def test_workers_do_not_change_the_result(cache, tmp_path):
     assert _same_weights(a["model"], b["model"]) and a["best"]["metric"] == "train_loss"
 
 
-def test_hypersphere_pass_uses_the_mean_positive_latent(cache):
+@pytest.mark.parametrize("cell_skip", ["none", "stats"])
+def test_hypersphere_pass_uses_the_mean_positive_latent(cache, cell_skip):
+    """Centre and radius from the BN-folded positive latents = the eval-mode forward's, sample by sample."""
     cfg = tiny_cfg()
+    cfg.model.cell_skip = cell_skip
     grid = model_grid(cfg)
     ds = SampleDataset(cache, ["00"], sample_params(cfg, grid, train=False, labels=False))
     loader = make_loader(ds, range(len(ds)), 4, 0, torch.device("cpu"))
     torch.manual_seed(0)
-    net = build_model(cfg.model, grid.nx, grid.ny).eval()
+    net = build_model(cfg.model, grid.nx, grid.ny).train()
+    with torch.no_grad():  # running statistics away from BN's initial (0, 1), so that folding them matters
+        for b in loader:
+            net(b.features, b.coords, b.counts, b.batch_size)
+    net.eval()
     sphere = Hypersphere(8, center_every=5, momentum=0.5)
     assert hypersphere_pass(net, loader, sphere, 0, False, torch.device("cpu"), DistInfo())
     with torch.no_grad():
