@@ -213,6 +213,9 @@ def test_cli_prepare_trains_the_models_then_runs_or_stops(tmp_path, monkeypatch,
     assert "navigate" not in calls and "g.pt" in capsys.readouterr().out
     assert main(["navigate", "--all", "--prepare", "--models", models, "--trials", "2"]) == 0
     assert calls["navigate"]["models"] == models and calls["navigate"]["trials"] == 2
+    calls.pop("navigate")
+    assert main(["navigate", "--method", "truth", "--trials", "1"]) == 0  # the oracle costmap needs no models
+    assert calls["navigate"]["method"] == "truth"
     assert main(["navigate", "--prepare"]) == 2  # needs --models
     assert main(["navigate", "--prepare", "--models", models, "--trials", "0",
                  "--train-set", "loss.unlabeled_mean=unlabeled"]) == 0
