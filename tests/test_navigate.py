@@ -216,6 +216,8 @@ def test_cli_prepare_trains_the_models_then_runs_or_stops(tmp_path, monkeypatch,
     calls.pop("navigate")
     assert main(["navigate", "--method", "truth", "--trials", "1"]) == 0  # the oracle costmap needs no models
     assert calls["navigate"]["method"] == "truth"
+    with pytest.raises(SystemExit):  # the oracle is a navigation method only: `gsat map` has no truth maps
+        main(["map", "--method", "truth"])
     assert main(["navigate", "--prepare"]) == 2  # needs --models
     assert main(["navigate", "--prepare", "--models", models, "--trials", "0",
                  "--train-set", "loss.unlabeled_mean=unlabeled"]) == 0

@@ -557,9 +557,7 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", help="GSAT RUN/best.pt, or a LeSTA checkpoint with --method lesta")
     p.add_argument("--onnx", help="an exported ONNX model (with --backend onnx)")
-    p.add_argument("--method", choices=["gsat", "dem-trav", "lesta", "truth"], default="gsat",
-                   help="truth: the platform's ground-truth costmap, an oracle that shows what the planner and the "
-                        "platform achieve with perfect maps")
+    p.add_argument("--method", choices=["gsat", "dem-trav", "lesta"], default="gsat")
     p.add_argument("--backend", choices=["torch", "onnx"], default="torch")
     p.add_argument("--preset", default="wheeled", help="DEM-Trav thresholds for --method dem-trav")
     p.add_argument("--data", help="folder dataset (with --seq; or map a bag with --bag)")
