@@ -4,7 +4,8 @@ Simulates `--frames` scans per route for each platform (world seed 7, route seed
 with the default configuration for `--epochs` (best.pt by validation F1 on the third route, as the paper
 selects its model on the evaluation set), then scores best.pt against the semantic labels and the
 platform's ground truth (and last.pt against the platform truth, as the demo's maps use it), and DEM-Trav
-(platform preset) against both on the same cells. Not a timed test: it takes
+(platform preset) against both on the same cells; finally last.pt's and DEM-Trav's maps fused along the
+third route in the 8.1 m mapping window, against the platform truth (`*_fused_map_*`). Not a timed test: it takes
 minutes (about 2 min per platform at 600 frames and 10 epochs on 2 CPU cores, simulation excluded).
 
     python benchmarks/bench_quality.py --out /tmp/quality --json quality.json
@@ -27,7 +28,7 @@ MAP_WINDOW = 8.1  # [m]
 def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, overrides: list[str]) -> dict:
     """Simulate, train, evaluate one platform: GSAT and DEM-Trav against the semantic labels and the platform
     truth on the 12 m window (Sec. V-A), and against the platform truth on the 8 m mapping window (Sec. VI-A)."""
-    from gsat.compare import evaluate_method
+    from gsat.compare import DatasetSpec, compare_dataset, evaluate_method
     from gsat.config import Config, apply_overrides
     from gsat.evaluate import evaluate
     from gsat.sim import simulate
@@ -67,6 +68,12 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
     r = evaluate_method("dem-trav", data, ["02"], map_cfg, gt="platform", cache=run / "cache", preset=platform,
                         progress=False)
     res.update({f"dem-trav_platform_map_{k}": r[k] for k in KEYS if k in r})
+    # the maps fused along route 02 in the mapping window (log-odds, as `gsat map`), each observed cell once
+    scores = compare_dataset(DatasetSpec(platform, run / "cache", ["02"], gsat=run / "last.pt"), map_cfg,
+                             progress=False)
+    for method, name in (("gsat", "gsat_last"), ("dem-trav", "dem-trav")):
+        r = scores.methods[method].fused.result()
+        res.update({f"{name}_fused_map_{k}": r[k] for k in ("precision", "recall", "f1", "cells")})
     return res
 
 

@@ -17,6 +17,7 @@ from gsat.compare import (
     comparison_table,
     dataset_specs,
     load_terrain_classes,
+    score_fused,
     terrain_classes,
 )
 from gsat.config import ConfigError
@@ -87,32 +88,55 @@ def _acc(tp, fp, fn, tn) -> BinaryAccumulator:
 
 def test_table_on_hand_made_counts():
     cells = np.array([5, 10, 4, 0, 2, 1, 1, 3])  # other, road, grass, low bush, high bush, rock, tree, slope
-    gsat = MethodScores(_acc(8, 2, 2, 8), _acc(6, 0, 4, 10), np.array([0, 10, 2, 0, 0, 0, 1, 3]))
+    gsat = MethodScores(_acc(8, 2, 2, 8), _acc(6, 0, 4, 10), np.array([0, 10, 2, 0, 0, 0, 1, 3]), _acc(3, 1, 1, 5))
     dem = MethodScores(_acc(0, 0, 0, 0), _acc(10, 10, 0, 0), cells.copy())
     d = DatasetScores("legged", ["02"], samples=3, class_cells=cells, gt_traversable=np.array([0, 9, 4, 0, 2, 0, 0, 1]),
                       methods={"gsat": gsat, "dem-trav": dem}, skipped={"lesta": "no LeSTA checkpoint"})
     header, rows = comparison_rows([d])
     assert header[:8] == ["dataset", "method", "P sem", "R sem", "F1 sem", "P GT", "R GT", "F1 GT"]
-    assert header[8:] == list(TERRAIN_CLASSES)
+    assert header[8] == "F1 map" and header[9:] == list(TERRAIN_CLASSES)
     by = {r[1]: r for r in rows}
     assert list(by) == ["GSAT", "DEM-Trav", "LeSTA", "platform GT", "cells"]
     assert by["GSAT"][2:8] == ["0.800", "0.800", "0.800", "1.000", "0.600", "0.750"]
-    assert by["GSAT"][8:] == ["100%", "50%", "–", "0%", "0%", "100%", "100%"]  # no low-bush cells: "–"
+    assert by["GSAT"][8] == "0.750" and by["DEM-Trav"][8] == "–"  # fused map: P 3/4, R 3/4; DEM-Trav none
+    assert by["GSAT"][9:] == ["100%", "50%", "–", "0%", "0%", "100%", "100%"]  # no low-bush cells: "–"
     assert by["DEM-Trav"][2:5] == ["–", "–", "–"] and by["DEM-Trav"][5:8] == ["0.500", "1.000", "0.667"]
     assert by["LeSTA"][2] == "skipped"
-    assert by["platform GT"][8:] == ["90%", "100%", "–", "100%", "0%", "0%", "33%"]
-    assert by["cells"][8:] == ["10", "4", "0", "2", "1", "1", "3"]
+    assert by["platform GT"][9:] == ["90%", "100%", "–", "100%", "0%", "0%", "33%"]
+    assert by["cells"][9:] == ["10", "4", "0", "2", "1", "1", "3"]
     text = comparison_table([d])
     lines = [ln for ln in text.splitlines() if ln.startswith("|")]
     assert len(lines) == 2 + len(rows) and len({len(ln) for ln in lines}) == 1  # aligned columns
     assert "legged: LeSTA skipped: no LeSTA checkpoint" in text
     flat = comparison_flat([d])
     assert flat["legged_gsat_platform_recall"] == pytest.approx(0.6)
+    assert flat["legged_gsat_map_f1"] == pytest.approx(0.75) and flat["legged_gsat_map_cells"] == 10
     assert flat["legged_dem-trav_semantic_f1"] is None  # no semantic cells
     assert flat["legged_gsat_slope_traversable"] == 1.0 and flat["legged_gt_slope_traversable"] == pytest.approx(1 / 3)
     assert flat["legged_low_bush_cells"] == 0 and flat["legged_gt_low_bush_traversable"] is None
     assert flat["legged_lesta_skipped"] == "no LeSTA checkpoint"
     json.dumps(flat, allow_nan=False)  # strict JSON
+
+
+def test_score_fused_counts_common_cells_once():
+    from gsat.bev import Grid
+    from gsat.mapping import LocalMap
+
+    g = Grid(0.0, 0.0, 1.0, 2, 3)
+    nan = np.nan
+
+    def lmap(trav, observed):
+        t = np.array(trav, np.float32)
+        return LocalMap(g, t, 1 - t, (t >= 0.5).astype(np.float32), np.zeros_like(t), np.array(observed, bool))
+
+    gt = lmap([[1.0, 1.0, 0.0], [1.0, 0.0, nan]], [[1, 1, 1], [1, 1, 0]])
+    a = lmap([[0.9, 0.2, 0.1], [0.8, 0.7, 0.9]], [[1, 1, 1], [1, 1, 1]])
+    b = lmap([[0.6, 0.6, 0.6], [nan, 0.6, 0.6]], [[1, 1, 1], [0, 1, 1]])  # (1, 0) unseen: not scored for anyone
+    acc = score_fused({"a": a, "b": b}, gt)
+    # common cells: (0,0) T, (0,1) T, (0,2) F, (1,1) F; (1,0) unseen by b, (1,2) no truth
+    ra, rb = acc["a"].result(), acc["b"].result()
+    assert (ra["tp"], ra["fn"], ra["fp"], ra["tn"]) == (1, 1, 1, 1)
+    assert (rb["tp"], rb["fn"], rb["fp"], rb["tn"]) == (2, 0, 2, 0)
 
 
 def test_dataset_specs_from_named_options(tmp_path):

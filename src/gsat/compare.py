@@ -10,7 +10,7 @@ unknown counts as "not traversable" for it, so no method can improve its score b
 datasets (a wheeled and a legged one, say) and adds the paper's mapping experiment (Sec. VI-A): per
 terrain class of the simulator's world (`terrain_classes`), the share of the scored cells that each method
 calls traversable next to the share the platform's ground truth calls traversable, and the fused maps of
-every method side by side.
+every method side by side, each scored against the platform's ground truth (`score_fused`).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 from gsat.bev import Grid, crop_points, point_counts, project_labels
 from gsat.config import Config, ConfigError
 from gsat.data.frame import DataError
-from gsat.data.ontology import NORMAL, UNKNOWN
+from gsat.data.ontology import ANOMALOUS, NORMAL, UNKNOWN
 from gsat.metrics import BinaryAccumulator
 
 log = logging.getLogger(__name__)
@@ -235,6 +235,7 @@ class MethodScores:
     semantic: BinaryAccumulator = field(default_factory=BinaryAccumulator)
     platform: BinaryAccumulator = field(default_factory=BinaryAccumulator)
     traversable: np.ndarray = field(default_factory=lambda: np.zeros(1 + len(TERRAIN_CLASSES), np.int64))
+    fused: BinaryAccumulator = field(default_factory=BinaryAccumulator)  # fused map vs platform GT (`score_fused`)
 
 
 @dataclass
@@ -343,9 +344,31 @@ def ground_truth_map(truth, world: Grid, observed: np.ndarray, threshold: float 
                     np.full(world.shape, np.nan, np.float32), known)
 
 
+def score_fused(maps: Mapping[str, object], gt, threshold: float = 0.5) -> dict[str, BinaryAccumulator]:
+    """Each method's fused map (traversability >= threshold) against the GT map, on the cells every map observed.
+
+    maps: method -> fused LocalMap on one world grid; gt: the platform GT LocalMap on that grid. A cell counts
+    once, however many scans saw it, so this is the score of the map a robot is left with.
+    """
+    common = np.isfinite(gt.traversability)
+    for m in maps.values():
+        common &= m.observed
+    truth = np.where(gt.traversability >= threshold, NORMAL, ANOMALOUS).astype(np.uint8)
+    out = {}
+    for method, m in maps.items():
+        acc = BinaryAccumulator()
+        acc.add(np.nan_to_num(m.traversability, nan=0.0) >= threshold, truth, valid=common)
+        out[method] = acc
+    return out
+
+
 def compare_dataset(spec: DatasetSpec, cfg: Config, slope_deg: float = SLOPE_DEG, maps: bool = True,
                     progress: bool = True) -> DatasetScores:
-    """Every method over one pass of a dataset's cached scans: metrics, terrain-class shares, fused maps."""
+    """Every method over one pass of a dataset's cached scans: metrics, terrain-class shares, fused maps.
+
+    `maps`: fuse every method's maps along the first sequence (log-odds, `gsat.mapping.FusedMap`) and score
+    them against the platform GT (`score_fused`).
+    """
     from tqdm import tqdm
 
     from gsat.data.dataset import ensure_cache
@@ -406,6 +429,9 @@ def compare_dataset(spec: DatasetSpec, cfg: Config, slope_deg: float = SLOPE_DEG
         seen = np.any([m.observed for m in out.maps.values()], axis=0)
         world = next(iter(fused.values())).grid
         out.maps["ground truth"] = ground_truth_map(truths[seqs[0]], world, seen, ev.tau_threshold)
+        fused_maps = {m: lm for m, lm in out.maps.items() if m in out.methods}
+        for method, acc in score_fused(fused_maps, out.maps["ground truth"], ev.tau_threshold).items():
+            out.methods[method].fused = acc
         out.class_map = raster_on_grid(classes[seqs[0]], truths[seqs[0]], world, seen)
         out.trajectory = np.asarray(traj)
     return out
@@ -426,7 +452,7 @@ def _metric_cells(acc: BinaryAccumulator) -> list[str]:
 
 def comparison_rows(datasets: Sequence[DatasetScores]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the comparison table: per dataset one row per method, the ground truth, cell counts."""
-    header = ["dataset", "method", "P sem", "R sem", "F1 sem", "P GT", "R GT", "F1 GT", *TERRAIN_CLASSES]
+    header = ["dataset", "method", "P sem", "R sem", "F1 sem", "P GT", "R GT", "F1 GT", "F1 map", *TERRAIN_CLASSES]
     rows = []
     for d in datasets:
         n = d.class_cells[1:]
@@ -435,12 +461,12 @@ def comparison_rows(datasets: Sequence[DatasetScores]) -> tuple[list[str], list[
                 s = d.methods[method]
                 shares = [_share(k, c) for k, c in zip(s.traversable[1:], n, strict=True)]
                 rows.append([d.name, DISPLAY[method], *_metric_cells(s.semantic), *_metric_cells(s.platform),
-                             *shares])
+                             _metric_cells(s.fused)[2], *shares])
             else:
-                rows.append([d.name, DISPLAY[method], *["skipped"] + ["–"] * (5 + len(TERRAIN_CLASSES))])
+                rows.append([d.name, DISPLAY[method], *["skipped"] + ["–"] * (6 + len(TERRAIN_CLASSES))])
         gt = [_share(k, c) for k, c in zip(d.gt_traversable[1:], n, strict=True)]
-        rows.append([d.name, "platform GT", *["–"] * 6, *gt])
-        rows.append([d.name, "cells", *["–"] * 6, *(str(int(c)) for c in n)])
+        rows.append([d.name, "platform GT", *["–"] * 7, *gt])
+        rows.append([d.name, "cells", *["–"] * 7, *(str(int(c)) for c in n)])
     return header, rows
 
 
@@ -463,6 +489,8 @@ def comparison_table(datasets: Sequence[DatasetScores], slope_deg: float = SLOPE
         "simulator's platform ground truth (the dataset's name). Class columns: share of the scored cells of "
         f"that terrain class predicted traversable (platform GT row: share the platform can traverse; slope: "
         f"> {slope_deg:g} deg). All methods scored on the same cells.",
+        "F1 map: each method's map fused along the first sequence (log-odds, as `gsat map`) against the platform "
+        "ground truth, every cell that all maps observed counted once.",
     ]
     for d in datasets:
         notes += [f"{d.name}: {DISPLAY[m]} skipped: {why}" for m, why in d.skipped.items()]
@@ -471,7 +499,7 @@ def comparison_table(datasets: Sequence[DatasetScores], slope_deg: float = SLOPE
 
 
 def comparison_flat(datasets: Sequence[DatasetScores]) -> dict:
-    """Flat JSON object: <dataset>_<method>_<semantic|platform>_<metric>, class shares and cell counts."""
+    """Flat JSON object: <dataset>_<method>_<semantic|platform|map>_<metric>, class shares and cell counts."""
     from gsat.evaluate import json_ready, result_with_rates
 
     out: dict = {}
@@ -485,7 +513,7 @@ def comparison_flat(datasets: Sequence[DatasetScores]) -> dict:
             out[f"{key}_{c}_cells"] = n
             out[f"{key}_gt_{c}_traversable"] = d.gt_traversable[i] / n if n else None
         for method, s in d.methods.items():
-            for gt, acc in (("semantic", s.semantic), ("platform", s.platform)):
+            for gt, acc in (("semantic", s.semantic), ("platform", s.platform), ("map", s.fused)):
                 r = result_with_rates(acc)
                 for metric in ("precision", "recall", "f1", "auroc", "cells"):
                     out[f"{key}_{method}_{gt}_{metric}"] = r[metric] if r["cells"] else None
@@ -505,7 +533,7 @@ def compare(specs: Sequence[DatasetSpec], cfg: Config, slope_deg: float = SLOPE_
     names = [s.name for s in specs]
     if not specs or len(set(names)) != len(names):
         raise ConfigError(f"give each dataset once, by a distinct name (got {', '.join(names) or 'none'})")
-    datasets = [compare_dataset(s, cfg, slope_deg, maps=png is not None, progress=progress) for s in specs]
+    datasets = [compare_dataset(s, cfg, slope_deg, progress=progress) for s in specs]
     table = comparison_table(datasets, slope_deg)
     flat = comparison_flat(datasets)
     files = {}
