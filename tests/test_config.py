@@ -59,3 +59,14 @@ def test_bad_file_names_file(tmp_path):
         load_config(tmp_path / "missing.yaml")
     with pytest.raises(ConfigError, match="mapping"):
         config_from_dict({"train": 3})
+
+
+def test_shipped_legged_config_changes_only_its_two_settings():
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "configs" / "legged.yaml"
+    cfg = load_config(path)
+    assert cfg.supervision.past_window == 50 and cfg.model.dropout == 0.3
+    assert Config().supervision.past_window == 0  # the paper's future-only window stays the default
+    reset = apply_overrides(cfg, ["supervision.past_window=0", "model.dropout=0.2"])
+    assert reset == Config()

@@ -68,6 +68,21 @@ def test_thinning_and_window():
     assert (poses[idx, 0, 3] - poses[10, 0, 3] >= 1.5 - 1e-9).all()
 
 
+def test_past_window_adds_the_poses_before_the_scan():
+    poses = np.tile(np.eye(4), (200, 1, 1))
+    poses[:, 0, 3] = np.arange(200) * 0.05  # 5 cm per pose, one pose per 0.1 s
+    times = np.arange(200) * 0.1
+    t = 100
+    future = trajectory_window(poses, t, min_gap=0.2, near_range=1.5, times=times, span=6.0)
+    both = trajectory_window(poses, t, min_gap=0.2, near_range=1.5, times=times, span=6.0, past=10, past_span=6.0)
+    ahead = poses[both, 0, 3] - poses[t, 0, 3]
+    assert (poses[future, 0, 3] > poses[t, 0, 3]).all()
+    assert ahead.min() == pytest.approx(-3.0, abs=0.11) and ahead.max() == pytest.approx(3.0, abs=0.11)
+    assert (np.abs(ahead) >= 1.5 - 1e-9).all()  # near-range poses still dropped, on both sides
+    frames = trajectory_window(poses, t, window=40, min_gap=0.2, near_range=1.5, past=40)
+    assert poses[frames, 0, 3].min() == pytest.approx(poses[t - 40, 0, 3])  # frames: the 40 poses before
+
+
 def test_supervision_grid_straight_path():
     grid = Grid.centered(12, 12, 0.15)
     xs = np.arange(2.0, 5.0, 0.2)
@@ -125,3 +140,10 @@ def test_window_counted_in_samples_spans_n_sample_periods_of_frames():
         scan_trajectory(poses, np.ones(n), 10, by_samples)
     with pytest.raises(ValueError, match="window_unit"):
         SupervisionParams(window_unit="seconds")
+    past = SupervisionParams(window=50, sample_period=0.3, window_unit="samples", past_window=20)
+    assert past.past_span == pytest.approx(6.0)
+    traj_p, tau_p = scan_trajectory(poses, np.arange(n) / n, 150, past, times)  # scan 150: 15 m along
+    behind = traj_p[traj_p[:, 0] < 0]
+    assert behind[:, 0].min() == pytest.approx(-6.0, abs=0.11) and behind[:, 0].max() <= -1.5 + 1e-6
+    assert traj_p[:, 0].max() == pytest.approx(15.0, abs=0.21)  # the future window: as before (thinned from -6 m)
+    assert np.all(np.diff(tau_p) > 0)  # each pose keeps its own tau, in path order

@@ -35,6 +35,7 @@ class SupervisionConfig:
     v_th: float = 0.2  # midpoint of the sigmoid, on v_error [m^2/s^2]
     window: int = 50  # n: future samples (or frames, see window_unit) supervising each scan
     window_unit: str = "samples"  # "samples": n x sample_period seconds of poses (authors: 50 x 0.3 s); "frames"
+    past_window: int = 0  # also the poses this many samples (frames) BEFORE the scan; 0: the paper (future only)
     min_gap: float = 0.2  # [m] poses thinned to at least this spacing
     near_range: float = 1.5  # [m] poses (and points) closer than this to the sensor are dropped
     footprint_length: float = 1.2  # [m] along the heading

@@ -128,7 +128,7 @@ def thin_by_distance(xy: np.ndarray, min_gap: float) -> np.ndarray:
 
 def trajectory_window(
     poses: np.ndarray, t: int, window: int = 50, min_gap: float = 0.2, near_range: float = 1.5,
-    times: np.ndarray | None = None, span: float | None = None,
+    times: np.ndarray | None = None, span: float | None = None, past: int = 0, past_span: float | None = None,
 ) -> np.ndarray:
     """Indices of the poses supervising scan t: the next `window` poses, thinned, near-range ones dropped.
 
@@ -137,11 +137,14 @@ def trajectory_window(
     (0.3 s), i.e. 15 s of driving, not 50 LiDAR frames (5 s at 10 Hz, which ends the positives ~4.5 m
     ahead of a 1 m/s robot and leaves the rest of the crop without a single positive cell).
     """
+    first = t
     if times is not None and span is not None:
         stop = int(np.searchsorted(times, times[t] + span + 1e-9, side="right"))
-        idx = np.arange(t, max(stop, t + 1))
+        if past_span:
+            first = int(np.searchsorted(times, times[t] - past_span - 1e-9, side="left"))
+        idx = np.arange(min(first, t), max(stop, t + 1))
     else:
-        idx = np.arange(t, min(t + window + 1, len(poses)))
+        idx = np.arange(max(t - past, 0), min(t + window + 1, len(poses)))
     pos = poses[idx, :3, 3]
     idx = idx[thin_by_distance(pos[:, :2], min_gap)]
     dist = np.linalg.norm(poses[idx, :2, 3] - poses[t, :2, 3], axis=1)
@@ -214,6 +217,7 @@ class SupervisionParams:
     sample_period: float = 0.3
     require_motion: bool = True
     window_unit: str = "samples"  # n counts samples (n x sample_period seconds of poses) or "frames"
+    past_window: int = 0  # the same count of poses BEFORE the scan (0: the paper's future window only)
 
     def __post_init__(self):
         if self.window_unit not in WINDOW_UNITS:
@@ -224,6 +228,11 @@ class SupervisionParams:
         """Duration [s] of the trajectory window when it counts samples, None when it counts frames."""
         return self.window * self.sample_period if self.window_unit == "samples" else None
 
+    @property
+    def past_span(self) -> float | None:
+        """Duration [s] of the past window when it counts samples, None when it counts frames."""
+        return self.past_window * self.sample_period if self.window_unit == "samples" else None
+
 
 def supervision_params(cfg) -> SupervisionParams:
     """Factory: plain supervision parameters from a `SupervisionConfig`."""
@@ -231,6 +240,7 @@ def supervision_params(cfg) -> SupervisionParams:
         eta=cfg.eta, v_th=cfg.v_th, window=cfg.window, min_gap=cfg.min_gap, near_range=cfg.near_range,
         footprint_length=cfg.footprint_length, footprint_width=cfg.footprint_width,
         sample_period=cfg.sample_period, require_motion=cfg.require_motion, window_unit=cfg.window_unit,
+        past_window=cfg.past_window,
     )
 
 
@@ -259,6 +269,7 @@ def scan_trajectory(
     span = params.window_span
     if span is not None and times is None:
         raise ValueError("scan_trajectory: a window counted in samples needs the pose times")
-    idx = trajectory_window(poses, t, params.window, params.min_gap, params.near_range, times, span)
+    idx = trajectory_window(poses, t, params.window, params.min_gap, params.near_range, times, span,
+                            params.past_window, params.past_span)
     traj = poses_in_levelled_frame(poses[idx], poses[t]).astype(np.float32)
     return traj, np.asarray(tau[idx], dtype=np.float32)

@@ -35,9 +35,12 @@ Z_MARGIN = 1.0  # [m] kept beyond the z crop, so pitch augmentation has data
 def _fingerprint(seq: KittiSequence, grid: Grid, z_range: tuple[float, float], params: SupervisionParams,
                  ontology: Ontology, drop_near_points: bool) -> str:
     stat = [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in (seq.path / "poses.txt",)]
+    sup = asdict(params)
+    if not sup.get("past_window"):  # the default: caches made before the option existed stay valid
+        sup.pop("past_window", None)
     payload = {
         "version": CACHE_VERSION, "source": str(seq.path.resolve()), "n": len(seq), "files": stat,
-        "grid": asdict(grid), "z": z_range, "params": asdict(params), "drop_near": drop_near_points,
+        "grid": asdict(grid), "z": z_range, "params": sup, "drop_near": drop_near_points,
         "normal": sorted(ontology.normal), "ignored": sorted(ontology.ignored),
         "labels": sum(p is not None for p in seq.label_paths), "velocity": seq.cmd_vel is not None,
     }
