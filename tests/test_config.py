@@ -70,3 +70,5 @@ def test_shipped_legged_config_changes_only_its_two_settings():
     assert Config().supervision.past_window == 0  # the paper's future-only window stays the default
     reset = apply_overrides(cfg, ["supervision.past_window=0", "model.dropout=0.2"])
     assert reset == Config()
+    with pytest.raises(ConfigError, match="past_window"):
+        apply_overrides(Config(), ["supervision.past_window=-1"])

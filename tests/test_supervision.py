@@ -140,6 +140,8 @@ def test_window_counted_in_samples_spans_n_sample_periods_of_frames():
         scan_trajectory(poses, np.ones(n), 10, by_samples)
     with pytest.raises(ValueError, match="window_unit"):
         SupervisionParams(window_unit="seconds")
+    with pytest.raises(ValueError, match="past_window"):
+        SupervisionParams(past_window=-1)
     past = SupervisionParams(window=50, sample_period=0.3, window_unit="samples", past_window=20)
     assert past.past_span == pytest.approx(6.0)
     traj_p, tau_p = scan_trajectory(poses, np.arange(n) / n, 150, past, times)  # scan 150: 15 m along

@@ -252,6 +252,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("hypersphere.radius_momentum: must lie in [0, 1]")
     if cfg.hypersphere.center_every < 1:
         raise ConfigError("hypersphere.center_every: must be at least 1")
+    if cfg.supervision.window < 0 or cfg.supervision.past_window < 0:
+        raise ConfigError("supervision.window and supervision.past_window: must be >= 0 (poses after / before)")
 
 
 def config_from_dict(values: dict | None, where: str = "config") -> Config:

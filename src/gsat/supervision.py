@@ -222,6 +222,8 @@ class SupervisionParams:
     def __post_init__(self):
         if self.window_unit not in WINDOW_UNITS:
             raise ValueError(f"supervision.window_unit {self.window_unit!r}: expected one of {', '.join(WINDOW_UNITS)}")
+        if self.past_window < 0:
+            raise ValueError(f"supervision.past_window must be >= 0 (poses before the scan), got {self.past_window}")
 
     @property
     def window_span(self) -> float | None:
