@@ -69,6 +69,22 @@ def test_prepare_skips_up_to_date_and_rebuilds_on_change(tmp_path):
     assert not row["skipped"]
     (row,) = prepare(*args, SupervisionParams(window=10), Ontology(), force=True, progress=False)
     assert not row["skipped"]
+    (row,) = prepare(*args, SupervisionParams(window=10, past_window=10), Ontology(), progress=False)
+    assert not row["skipped"]  # a past window changes the supervision: rebuilt
+
+
+def test_past_window_puts_positives_behind_the_sensor(tmp_path):
+    data = _drive(tmp_path)
+    grid = Grid.centered(12, 12, 0.15)
+    cx, _ = grid.cell_centers()
+    xs = {}
+    for past in (0, 10):
+        cache = tmp_path / f"cache{past}"
+        prepare(data, ["00"], cache, grid, (-2, 2), SupervisionParams(past_window=past), Ontology(), progress=False)
+        g = load_sample_arrays(list_cached(cache, ["00"])[-1])["supervision"]  # the last scan, 2.7 s along
+        xs[past] = cx[np.nonzero(g >= 0)[0]]
+    assert xs[0].size == 0 or xs[0].min() > 0  # the paper's window: ahead only (none left at the end)
+    assert xs[10].min() < -1.5 and xs[10].min() >= -2.7 - 0.6  # 3 s back along the path, beyond the near range
 
 
 def test_a_cache_given_as_data_warns_when_its_supervision_differs_from_the_config(tmp_path, caplog):
