@@ -64,13 +64,13 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
         r = evaluate(run / "last.pt", data, ["02"], gt="platform", cache=run / "cache", progress=False,
                      overrides=[*overrides, *extra])
         res.update({f"gsat_last_{key}_{k}": r[k] for k in KEYS})
+    # DEM-Trav per scan in the mapping window, and the maps fused along route 02 there (log-odds, as `gsat
+    # map`; each observed cell once): one pass of `gsat compare` over the same scans
     map_cfg = apply_overrides(copy.deepcopy(cfg), window)
-    r = evaluate_method("dem-trav", data, ["02"], map_cfg, gt="platform", cache=run / "cache", preset=platform,
-                        progress=False)
-    res.update({f"dem-trav_platform_map_{k}": r[k] for k in KEYS if k in r})
-    # the maps fused along route 02 in the mapping window (log-odds, as `gsat map`), each observed cell once
     scores = compare_dataset(DatasetSpec(platform, run / "cache", ["02"], gsat=run / "last.pt"), map_cfg,
                              progress=False)
+    r = scores.methods["dem-trav"].platform.result()
+    res.update({f"dem-trav_platform_map_{k}": r[k] for k in KEYS})
     for method, name in (("gsat", "gsat_last"), ("dem-trav", "dem-trav")):
         r = scores.methods[method].fused.result()
         res.update({f"{name}_fused_map_{k}": r[k] for k in ("precision", "recall", "f1", "cells")})

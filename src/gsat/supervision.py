@@ -142,7 +142,7 @@ def trajectory_window(
         stop = int(np.searchsorted(times, times[t] + span + 1e-9, side="right"))
         if past_span:
             first = int(np.searchsorted(times, times[t] - past_span - 1e-9, side="left"))
-        idx = np.arange(min(first, t), max(stop, t + 1))
+        idx = np.arange(first, max(stop, t + 1))
     else:
         idx = np.arange(max(t - past, 0), min(t + window + 1, len(poses)))
     pos = poses[idx, :3, 3]

@@ -111,3 +111,28 @@ def test_a_cache_given_as_data_warns_when_its_supervision_differs_from_the_confi
     with caplog.at_level("WARNING"):
         ensure_cache(cache, ["00"], tmp_path / "unused", Config(), progress=False)
     assert "did not record its supervision" in caplog.records[0].message
+
+
+def test_a_cache_recorded_before_a_setting_existed_has_its_default(tmp_path, caplog):
+    import json
+
+    from gsat.config import Config
+    from gsat.data.dataset import ensure_cache
+
+    data = _drive(tmp_path)
+    cache = tmp_path / "cache"
+    prepare(data, ["00"], cache, Grid.centered(12, 12, 0.15), (-2, 2), SupervisionParams(), Ontology(),
+            progress=False)
+    index = cache / "00" / "index.json"
+    record = json.loads(index.read_text())
+    del record["supervision"]["past_window"]  # as written before `past_window` existed
+    index.write_text(json.dumps(record))
+    cfg = Config()
+    with caplog.at_level("WARNING"):
+        ensure_cache(cache, ["00"], tmp_path / "unused", cfg, progress=False)
+    assert not caplog.records  # the default (0) is what that cache was made with
+    cfg.supervision.past_window = 5
+    with caplog.at_level("WARNING"):
+        ensure_cache(cache, ["00"], tmp_path / "unused", cfg, progress=False)
+    (rec,) = caplog.records
+    assert "past_window 0 in the cache, 5 in the config" in rec.message

@@ -29,7 +29,7 @@ from gsat.data.frame import DataError, Frame
 from gsat.data.kitti import write_sequence
 from gsat.data.ontology import Ontology
 from gsat.data.samples import INDEX_FILE, list_cached, read_index
-from gsat.supervision import supervision_grid
+from gsat.supervision import SupervisionParams, supervision_grid
 
 log = logging.getLogger(__name__)
 
@@ -272,8 +272,10 @@ def is_cache(path: Path, sequences: Sequence[str]) -> bool:
 def warn_supervision_mismatch(cache: Path, sequences: Sequence[str], wanted: dict) -> list[str]:
     """Warn (and return the messages) for each cached sequence prepared with other supervision settings.
 
-    A cache given as --data is used as it is: its G and trajectories were made when it was prepared.
+    A cache given as --data is used as it is: its G and trajectories were made when it was prepared. A
+    setting the cache does not record was added to gsat after it was prepared: the cache has its default.
     """
+    defaults = asdict(SupervisionParams())
     messages = []
     for s in dict.fromkeys(sequences):
         stored = (read_index(cache, s) or {}).get("supervision")
@@ -281,6 +283,7 @@ def warn_supervision_mismatch(cache: Path, sequences: Sequence[str], wanted: dic
             msg = (f"{cache / s / INDEX_FILE}: prepared by an older gsat that did not record its supervision "
                    "settings (before the 15 s trajectory window); run `gsat prepare --force` to rebuild it")
         else:
+            stored = {**defaults, **stored}
             diff = {k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v}
             if not diff:
                 continue
