@@ -1,7 +1,8 @@
 """GSAT quality on the simulator (issue target): trail world, train on two routes, evaluate on a third; JSON out.
 
 Simulates `--frames` scans per route for each platform (world seed 7, route seeds 100-102), trains GSAT
-with the default configuration for `--epochs` (best.pt by validation F1 on the third route, as the paper
+with the platform's configuration (`PLATFORM_CONFIGS`: the defaults, configs/legged.yaml for the legged
+platform) for `--epochs` (best.pt by validation F1 on the third route, as the paper
 selects its model on the evaluation set), then scores best.pt against the semantic labels and the
 platform's ground truth (and last.pt against the platform truth, as the demo's maps use it), and DEM-Trav
 (platform preset) against both on the same cells; finally last.pt's and DEM-Trav's maps fused along the
@@ -23,13 +24,17 @@ KEYS = ("precision", "recall", "f1", "auroc", "cells")
 # The mapping experiment's window (paper Sec. VI-A: 8 m x 8 m at 0.15 m), 54 cells so that it is aligned with
 # the 80-cell model grid (53 cells would sit half a cell off): the `platform_map` figures.
 MAP_WINDOW = 8.1  # [m]
+# Each platform trains with the settings a team would use for it: the defaults for the wheeled platform, the
+# shipped legged config for the legged one (`--config legged=` for the defaults there too).
+PLATFORM_CONFIGS = {"legged": Path(__file__).resolve().parents[1] / "configs" / "legged.yaml"}  # = PLATFORM_OVERRIDES
 
 
-def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, overrides: list[str]) -> dict:
+def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, overrides: list[str],
+                 config: Path | None = None) -> dict:
     """Simulate, train, evaluate one platform: GSAT and DEM-Trav against the semantic labels and the platform
     truth on the 12 m window (Sec. V-A), and against the platform truth on the 8 m mapping window (Sec. VI-A)."""
     from gsat.compare import DatasetSpec, compare_dataset, evaluate_method
-    from gsat.config import Config, apply_overrides
+    from gsat.config import Config, apply_overrides, load_config
     from gsat.evaluate import evaluate
     from gsat.sim import simulate
     from gsat.train import train
@@ -42,10 +47,11 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
                      route_seed=100 + i, progress=False)
     t1 = time.perf_counter()
     run = out / "runs" / platform
-    cfg = apply_overrides(Config(), overrides)
+    cfg = apply_overrides(load_config(config) if config else Config(), overrides)
     summary = train(data, ["00", "01"], ["02"], run, cfg=cfg, seed=seed, epochs=epochs, progress=False)
     t2 = time.perf_counter()
-    res = {"platform": platform, "frames_per_route": frames, "epochs": epochs, "seed": seed,
+    res = {"platform": platform, "config": str(config) if config else "defaults", "frames_per_route": frames,
+           "epochs": epochs, "seed": seed,
            "best_epoch": summary["best"]["epoch"], "simulate_s": t1 - t0, "train_s": t2 - t1}
     for gt in ("semantic", "platform"):
         r = evaluate(run / "best.pt", data, ["02"], gt=gt, cache=run / "cache", progress=False, overrides=overrides)
@@ -85,10 +91,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=600)
     ap.add_argument("--epochs", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--config", action="append", default=[], metavar="PLATFORM=FILE",
+                    help="a platform's config file, repeatable; default legged=configs/legged.yaml "
+                         "(PLATFORM= alone: the defaults)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
-    results = {p: run_platform(a.out, p, a.frames, a.epochs, a.seed, a.set) for p in a.platforms.split(",")}
+    configs = dict(PLATFORM_CONFIGS)
+    for item in a.config:
+        name, sep, file = item.partition("=")
+        if not sep:
+            ap.error(f"--config {item!r}: expected PLATFORM=FILE")
+        configs[name] = Path(file) if file else None
+    results = {p: run_platform(a.out, p, a.frames, a.epochs, a.seed, a.set, configs.get(p))
+               for p in a.platforms.split(",")}
     text = json.dumps(results, indent=2, default=float)
     print(text)
     if a.json:

@@ -11,3 +11,6 @@ supervision:
   past_window: 50
 model:
   dropout: 0.3
+  # the authors' layout without the per-pillar skip: the skip's max over a pillar's points makes one-point
+  # pillars (grass at range) look unlike the dense positives, and the legged platform walks through most of them
+  cell_skip: none

@@ -61,14 +61,32 @@ def test_bad_file_names_file(tmp_path):
         config_from_dict({"train": 3})
 
 
-def test_shipped_legged_config_changes_only_its_two_settings():
+def test_shipped_legged_config_changes_only_its_three_settings():
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "configs" / "legged.yaml"
     cfg = load_config(path)
-    assert cfg.supervision.past_window == 50 and cfg.model.dropout == 0.3
+    assert cfg.supervision.past_window == 50 and cfg.model.dropout == 0.3 and cfg.model.cell_skip == "none"
     assert Config().supervision.past_window == 0  # the paper's future-only window stays the default
-    reset = apply_overrides(cfg, ["supervision.past_window=0", "model.dropout=0.2"])
+    reset = apply_overrides(cfg, ["supervision.past_window=0", "model.dropout=0.2", "model.cell_skip=pillar"])
+    from gsat.config import platform_config
+
+    assert platform_config("legged") == load_config(path)  # the demo's and bench_quality's legged settings
+    assert platform_config("wheeled") == Config()
     assert reset == Config()
     with pytest.raises(ConfigError, match="past_window"):
         apply_overrides(Config(), ["supervision.past_window=-1"])
+
+
+def test_a_stored_config_without_a_key_whose_default_changed_gets_the_former_default():
+    from gsat.config import FORMER_DEFAULTS, config_to_dict, with_former_defaults
+
+    assert Config().model.cell_skip == "pillar" and FORMER_DEFAULTS[("model", "cell_skip")] == "none"
+    stored = config_to_dict(Config())
+    del stored["model"]["cell_skip"]
+    upgraded = with_former_defaults(stored)
+    assert upgraded["model"]["cell_skip"] == "none" and "cell_skip" not in stored["model"]  # a copy
+    assert config_from_dict(upgraded).model.cell_skip == "none"
+    kept = with_former_defaults(config_to_dict(Config()))  # a key that is there is kept
+    assert kept["model"]["cell_skip"] == "pillar"
+    assert with_former_defaults({"train": {"epochs": 3}}) == {"train": {"epochs": 3}}  # no model section: none added

@@ -34,3 +34,24 @@ def test_demo_runs_without_the_fixtures(tmp_path, monkeypatch):
     assert "Not included" in md and "Metrics" in md and "scan_bev" not in result["files"]
     with pytest.raises(DataError, match="fixture"):
         run_demo(tmp_path / "inspect", config=cfg, full=False)
+
+
+def test_demo_trains_each_platform_with_its_shipped_settings_unless_given_a_config(tmp_path, monkeypatch):
+    import gsat.demo as demo
+    from gsat.config import platform_config
+
+    seen = {}
+
+    def fake_stage(out, platform, cfg, p):  # records the config each platform would train with
+        seen[platform] = cfg
+        return {"platform": platform, "results": {}}
+
+    monkeypatch.setattr(demo, "platform_stage", fake_stage)
+    monkeypatch.setattr(demo, "inspect_stage", lambda *a, **k: {})
+    monkeypatch.setattr(demo, "write_report", lambda *a, **k: {})
+    run_demo(tmp_path / "a")
+    assert seen["wheeled"] == Config() and seen["legged"] == platform_config("legged")
+    assert seen["legged"].model.cell_skip == "none" and seen["legged"].supervision.past_window == 50
+    given = apply_overrides(Config(), ["train.epochs=2"])
+    run_demo(tmp_path / "b", config=given)
+    assert seen["wheeled"] == given and seen["legged"] == given  # a given config applies to both as it is

@@ -322,13 +322,15 @@ def test_checkpoints_written_before_the_cell_skip_option_load_with_the_authors_l
     from gsat.bev import Grid
 
     cfg = Config()
+    assert cfg.model.cell_skip == "pillar"  # today's default
+    cfg.model.cell_skip = "none"  # what an older gsat built
     grid = Grid.centered(3.0, 3.0, 0.15)
     net = build_model(cfg.model, grid.nx, grid.ny)
     sphere = Hypersphere(cfg.model.latent_dim)
     sphere.update_center(torch.zeros(cfg.model.latent_dim), 0)
     sphere.update_radius(1.0)
     old = config_to_dict(cfg)
-    del old["model"]["cell_skip"]  # as an older gsat wrote it: no skip existed, the config default applies
+    del old["model"]["cell_skip"]  # as an older gsat wrote it: no skip existed, so its former default applies
     torch.save({"model": net.state_dict(), "hypersphere": sphere.state_dict(), "config": old, "grid": asdict(grid),
                 "epoch": 0}, tmp_path / "old.pt")
     loaded, _ = model_from_checkpoint(load_checkpoint(tmp_path / "old.pt"))

@@ -157,7 +157,9 @@ def cmd_demo(args) -> int:
     """Run the demonstration pipeline on built-in data and say where its outputs are."""
     from gsat.demo import run_demo
 
-    result = run_demo(Path(args.out), scan=Path(args.scan) if args.scan else None, config=_config(args),
+    given = getattr(args, "config", None) or getattr(args, "set", None)
+    config = _config(args) if given else None  # None: each platform with its shipped settings
+    result = run_demo(Path(args.out), scan=Path(args.scan) if args.scan else None, config=config,
                       full=not args.inspect_only)
     print(f"demo outputs in {result['out']}")
     for key, value in result.get("files", {}).items():

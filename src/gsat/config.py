@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import types
 import typing
@@ -65,9 +66,10 @@ class ModelConfig:
     recon_hidden: int = 16
     dropout: float = 0.2
     latent_activation: bool = True  # branches read BN + ReLU + dropout of z (authors' layout), else z itself
-    # q += a per-pillar Linear + BN + ReLU at full resolution (not in the paper): none | pillar (the pillar
-    # features) | stats (each pillar's mean x_l, y_l, z and sigma_z); 0 on empty cells
-    cell_skip: str = "none"
+    # q += a per-pillar Linear + BN + ReLU at full resolution (not in the authors' code, whose stride-2 backbone
+    # and x2 upsampling blur one-cell obstacles into the ground): pillar (the pillar features, default) |
+    # stats (each pillar's mean x_l, y_l, z and sigma_z) | none (the authors' layout); 0 on empty cells
+    cell_skip: str = "pillar"
     empty_cells_unknown: bool = True  # maps mark cells without points unknown
 
 
@@ -269,6 +271,32 @@ def config_from_dict(values: dict | None, where: str = "config") -> Config:
         merge_section(getattr(cfg, name), sub or {}, f"{where}: {name}")
     _validate(cfg)
     return cfg
+
+
+# The settings of the shipped per-platform configs (configs/<platform>.yaml holds the same, for `--config`):
+# what `gsat demo` and `bench_quality` train each platform with. The wheeled platform uses the defaults.
+PLATFORM_OVERRIDES = {"legged": ("supervision.past_window=50", "model.dropout=0.3", "model.cell_skip=none")}
+
+
+def platform_config(platform: str, base: Config | None = None) -> Config:
+    """A copy of `base` (default: the defaults) with the platform's `PLATFORM_OVERRIDES` applied."""
+    return apply_overrides(copy.deepcopy(base) if base is not None else Config(),
+                           list(PLATFORM_OVERRIDES.get(platform, ())))
+
+
+# Settings whose default changed: a stored config (a checkpoint's) that lacks one was written while the former
+# default applied, so it gets that value rather than today's default.
+FORMER_DEFAULTS = {("model", "cell_skip"): "none"}  # the per-pillar skip became the default after this key existed
+
+
+def with_former_defaults(values: dict) -> dict:
+    """A copy of a stored nested config with `FORMER_DEFAULTS` filled in where its section lacks the key."""
+    out = {name: dict(sub) if isinstance(sub, dict) else sub for name, sub in values.items()}
+    for (section, key), former in FORMER_DEFAULTS.items():
+        sub = out.get(section)
+        if isinstance(sub, dict) and key not in sub:
+            sub[key] = former
+    return out
 
 
 def config_to_dict(cfg: Config) -> dict:

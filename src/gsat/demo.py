@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gsat.bev import Grid
-from gsat.config import Config, apply_overrides
+from gsat.config import Config, apply_overrides, platform_config
 from gsat.data.frame import DataError
 from gsat.data.kitti import atomic_write_text, read_scan_returns
 from gsat.data.ontology import load_ontology
@@ -206,7 +206,11 @@ def write_report(out: Path, inspected: dict, stages: list[dict], seconds: float)
 
 def run_demo(out: Path, scan: Path | None = None, config: Config | None = None, params: DemoParams | None = None,
              full: bool = True) -> dict:
-    """Run the demo into `out`; returns the files written (and the metrics)."""
+    """Run the demo into `out`; returns the files written (and the metrics).
+
+    Without `config` each platform trains with its shipped settings (`PLATFORM_OVERRIDES`: configs/legged.yaml
+    for the legged one); with one, both train with it.
+    """
     t0 = time.perf_counter()
     cfg = config or Config()
     p = params or DemoParams()
@@ -223,7 +227,8 @@ def run_demo(out: Path, scan: Path | None = None, config: Config | None = None, 
     stages = []
     for platform in PLATFORMS:
         log.info("demo: %s platform", platform)
-        stages.append(platform_stage(out, platform, train_cfg, p))
+        stages.append(platform_stage(out, platform, platform_config(platform, train_cfg) if config is None
+                                     else train_cfg, p))
     files.update(write_report(out, inspected, stages, time.perf_counter() - t0))
     metrics = {f"{st['platform']}_{m}_{gt}_f1": r["f1"] for st in stages for (m, gt), r in st["results"].items()}
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2, default=float) + "\n")

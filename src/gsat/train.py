@@ -39,7 +39,14 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from gsat import __version__
 from gsat.batching import Batch, cell_values, collate_items
-from gsat.config import Config, ConfigError, config_from_dict, config_to_dict, dump_yaml
+from gsat.config import (
+    Config,
+    ConfigError,
+    config_from_dict,
+    config_to_dict,
+    dump_yaml,
+    with_former_defaults,
+)
 from gsat.data.dataset import (
     EpochSampler,
     SampleDataset,
@@ -244,6 +251,8 @@ def load_checkpoint(path: Path) -> dict:
     missing = {"model", "hypersphere", "config", "grid", "epoch"} - set(ckpt)
     if missing:
         raise DataError(f"{path}: not a gsat checkpoint (lacks {', '.join(sorted(missing))})")
+    if isinstance(ckpt["config"], dict):
+        ckpt["config"] = with_former_defaults(ckpt["config"])
     return ckpt
 
 

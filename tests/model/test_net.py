@@ -31,10 +31,12 @@ def _batch(nx=12, ny=11, b=2, seed=0):
 
 
 def test_parameter_count_matches_the_authors_size():
-    net = build_model(ModelConfig(), 160, 160)
+    net = build_model(ModelConfig(cell_skip="none"), 160, 160)  # the authors' layout
     n = count_parameters(net)
     print(f"GSATNet parameters: {n}")
     assert 11_000 <= n <= 12_000  # paper/authors: about 11.5k
+    skip = count_parameters(build_model(ModelConfig(), 160, 160)) - n  # the default per-pillar skip
+    assert skip == 16 * 32 + 2 * 32  # Linear(16 -> 32) without bias, BN affine
 
 
 def test_latent_activation_switch_makes_the_branches_read_z_itself():

@@ -148,6 +148,9 @@ def test_pillar_skip_passes_batch_norm_gradients_to_rows_that_carry_one():
     (skip(rows) * g).sum().backward()
     (ref(rows_ref) * g).sum().backward()
     torch.testing.assert_close(rows.grad, rows_ref.grad, atol=1e-5, rtol=1e-4)  # through the batch statistics too
+    torch.testing.assert_close(skip.linear.weight.grad, ref[0].weight.grad, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(skip.bn.bias.grad, ref[1].bias.grad, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(skip.bn.running_var, ref[1].running_var, atol=1e-6, rtol=1e-5)
 
 
 @pytest.mark.parametrize("ties", [False, True])
