@@ -1,8 +1,8 @@
 """GSAT quality on the simulator (issue target): trail world, train on two routes, evaluate on a third; JSON out.
 
 Simulates `--frames` scans per route for each platform (world seed 7, route seeds 100-102), trains GSAT
-with the platform's configuration (`PLATFORM_CONFIGS`: the defaults, configs/legged.yaml for the legged
-platform) for `--epochs` (best.pt by validation F1 on the third route, as the paper
+with the platform's shipped settings (`gsat.config.platform_config`: the defaults, those of
+configs/legged.yaml for the legged platform) for `--epochs` (best.pt by validation F1 on the third route, as the paper
 selects its model on the evaluation set), then scores best.pt against the semantic labels and the
 platform's ground truth (and last.pt against the platform truth, as the demo's maps use it), and DEM-Trav
 (platform preset) against both on the same cells; finally last.pt's and DEM-Trav's maps fused along the
@@ -24,17 +24,16 @@ KEYS = ("precision", "recall", "f1", "auroc", "cells")
 # The mapping experiment's window (paper Sec. VI-A: 8 m x 8 m at 0.15 m), 54 cells so that it is aligned with
 # the 80-cell model grid (53 cells would sit half a cell off): the `platform_map` figures.
 MAP_WINDOW = 8.1  # [m]
-# Each platform trains with the settings a team would use for it: the defaults for the wheeled platform, the
-# shipped legged config for the legged one (`--config legged=` for the defaults there too).
-PLATFORM_CONFIGS = {"legged": Path(__file__).resolve().parents[1] / "configs" / "legged.yaml"}  # = PLATFORM_OVERRIDES
 
 
 def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, overrides: list[str],
-                 config: Path | None = None) -> dict:
+                 base, config_name: str = "defaults") -> dict:
     """Simulate, train, evaluate one platform: GSAT and DEM-Trav against the semantic labels and the platform
-    truth on the 12 m window (Sec. V-A), and against the platform truth on the 8 m mapping window (Sec. VI-A)."""
+    truth on the 12 m window (Sec. V-A), and against the platform truth on the 8 m mapping window (Sec. VI-A).
+
+    base: the Config to train with before `overrides`; config_name: where it came from (for the JSON)."""
     from gsat.compare import DatasetSpec, compare_dataset, evaluate_method
-    from gsat.config import Config, apply_overrides, load_config
+    from gsat.config import apply_overrides
     from gsat.evaluate import evaluate
     from gsat.sim import simulate
     from gsat.train import train
@@ -47,10 +46,10 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
                      route_seed=100 + i, progress=False)
     t1 = time.perf_counter()
     run = out / "runs" / platform
-    cfg = apply_overrides(load_config(config) if config else Config(), overrides)
+    cfg = apply_overrides(copy.deepcopy(base), overrides)
     summary = train(data, ["00", "01"], ["02"], run, cfg=cfg, seed=seed, epochs=epochs, progress=False)
     t2 = time.perf_counter()
-    res = {"platform": platform, "config": str(config) if config else "defaults", "frames_per_route": frames,
+    res = {"platform": platform, "config": config_name, "frames_per_route": frames,
            "epochs": epochs, "seed": seed,
            "best_epoch": summary["best"]["epoch"], "simulate_s": t1 - t0, "train_s": t2 - t1}
     for gt in ("semantic", "platform"):
@@ -92,19 +91,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--config", action="append", default=[], metavar="PLATFORM=FILE",
-                    help="a platform's config file, repeatable; default legged=configs/legged.yaml "
-                         "(PLATFORM= alone: the defaults)")
+                    help="a platform's config file, repeatable (PLATFORM= alone: the defaults); without it each "
+                         "platform trains with its shipped settings (configs/legged.yaml's for the legged one)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
-    configs = dict(PLATFORM_CONFIGS)
+    from gsat.config import PLATFORM_OVERRIDES, Config, load_config, platform_config
+
+    platforms = a.platforms.split(",")
+    bases = {p: (platform_config(p), "shipped" if p in PLATFORM_OVERRIDES else "defaults") for p in platforms}
     for item in a.config:
         name, sep, file = item.partition("=")
         if not sep:
             ap.error(f"--config {item!r}: expected PLATFORM=FILE")
-        configs[name] = Path(file) if file else None
-    results = {p: run_platform(a.out, p, a.frames, a.epochs, a.seed, a.set, configs.get(p))
-               for p in a.platforms.split(",")}
+        bases[name] = (load_config(file), file) if file else (Config(), "defaults")
+    results = {p: run_platform(a.out, p, a.frames, a.epochs, a.seed, a.set, *bases[p]) for p in platforms}
     text = json.dumps(results, indent=2, default=float)
     print(text)
     if a.json:

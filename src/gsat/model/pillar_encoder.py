@@ -36,7 +36,7 @@ def linear_bn_affine(x: torch.Tensor, weight: torch.Tensor, bn: nn.BatchNorm1d) 
     Eval mode: running statistics.
     """
     if bn.training or not bn.track_running_stats or bn.running_mean is None:
-        xd = x.float() if x.requires_grad else x.detach().float()
+        xd = x.float()  # the gradient flows through the statistics when x carries one
         m = xd.mean(dim=0)  # (F,)
         xc = xd - m
         cov = xc.T @ xc / max(len(xd), 1)  # (F, F) population covariance
