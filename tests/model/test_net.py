@@ -68,6 +68,22 @@ def test_forward_selects_occupied_cells_or_all_cells():
     assert out.recon_rows is None
 
 
+@pytest.mark.parametrize(("nx", "ny"), [(12, 11), (11, 12), (12, 12), (11, 11)])
+def test_unpadded_neck_map_gives_the_padded_maps_cells(nx, ny):
+    """The training forward reads q from the neck's map before its replicated last row / column."""
+    batch = _batch(nx, ny)
+    net = GSATNet(nx, ny).eval()
+    cells = torch.cat([batch.coords, torch.tensor([[0, nx - 1, ny - 1], [1, nx - 1, 0], [1, 0, ny - 1]])])
+    with torch.no_grad():
+        pillar = net.pillar_encoder(batch.features, batch.counts)
+        padded = net.backbone_map(pillar, batch.coords, batch.batch_size)  # (B, D, nx, ny)
+        short = net.backbone_map(pillar, batch.coords, batch.batch_size, pad=False)  # (B, D, 2h-1, 2w-1)
+    assert padded.shape[-2:] == (nx, ny) and short.shape[-2:] == (nx - 1 + nx % 2, ny - 1 + ny % 2)
+    assert torch.equal(net.gather_cells(short, cells), net.gather_cells(padded, cells))
+    with pytest.raises(ValueError, match="does not fit"):
+        net.gather_cells(short[:, :, :-2], cells)
+
+
 def test_empty_cells_do_not_reach_the_head_bn_statistics():
     batch = _batch()
     torch.manual_seed(0)

@@ -18,17 +18,20 @@ def conv_bn_relu(c_in: int, c_out: int, kernel: int = 3, stride: int = 1) -> nn.
     )
 
 
-def upsample_aligned(x: torch.Tensor, nx: int, ny: int) -> torch.Tensor:
+def upsample_aligned(x: torch.Tensor, nx: int, ny: int, pad: bool = True) -> torch.Tensor:
     """Bilinear x2 of a stride-2 map (B, C, h, w) back to (B, C, nx, ny), cell i sampled at coarse i/2.
 
     A stride-2, pad-1, 3x3 conv centres its output j on input cell 2j, so output cell i reads the coarse
     map at i/2 exactly: align_corners on size (2h-1, 2w-1), then the last row/column replicated when
     nx (ny) is even (h = ceil(nx / 2)). Works for odd and even grids alike.
+
+    pad=False: stop before the replication, (B, C, 2h-1, 2w-1); a reader of cells then clamps their
+    indices to it (`GSATNet.gather_cells`), which reads the same values without the pad's copy.
     """
     h, w = x.shape[-2:]
     y = F.interpolate(x, size=(2 * h - 1, 2 * w - 1), mode="bilinear", align_corners=True)  # (B, C, 2h-1, 2w-1)
     pad_x, pad_y = nx - (2 * h - 1), ny - (2 * w - 1)  # 0 (odd) or 1 (even)
-    if pad_x or pad_y:
+    if pad and (pad_x or pad_y):
         y = F.pad(y, (0, pad_y, 0, pad_x), mode="replicate")  # (B, C, nx, ny)
     return y
 
@@ -86,6 +89,6 @@ class Neck(nn.Module):
         super().__init__()
         self.proj = conv_bn_relu(in_channels, feature_dim, kernel=1)
 
-    def forward(self, x: torch.Tensor, nx: int, ny: int) -> torch.Tensor:
-        """(B, C, h, w) -> q (B, D, nx, ny)."""
-        return upsample_aligned(self.proj(x), nx, ny)
+    def forward(self, x: torch.Tensor, nx: int, ny: int, pad: bool = True) -> torch.Tensor:
+        """(B, C, h, w) -> q (B, D, nx, ny); without `pad` the last row / column of an even grid is left out."""
+        return upsample_aligned(self.proj(x), nx, ny, pad)

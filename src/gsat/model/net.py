@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from gsat.model.backbone import Backbone, Neck, folded_bn, sample_aligned
+from gsat.model.backbone import Backbone, Neck, folded_bn, upsample_aligned
 from gsat.model.head import TraversabilityHead
 from gsat.model.pillar_encoder import PillarEncoder, PillarSkip, linear_cell_index, scatter_to_canvas
 
@@ -126,16 +126,30 @@ class GSATNet(nn.Module):
             return q
         return q + scatter_to_canvas(self.skip(skip_rows), coords, batch_size, self.nx, self.ny)
 
-    def backbone_map(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int) -> torch.Tensor:
-        """The backbone and neck's q (B, D, nx, ny) of pillar features (P, C) at coords (P, 3), without the skip."""
+    def backbone_map(self, pillar: torch.Tensor, coords: torch.Tensor, batch_size: int,
+                     pad: bool = True) -> torch.Tensor:
+        """The backbone and neck's q (B, D, nx, ny) of pillar features (P, C) at coords (P, 3), without the skip.
+
+        pad=False: the neck's map before its replicated last row / column (`upsample_aligned`), for
+        `gather_cells` alone (the training forward: the pad's copy and its backward were ~5 % of a step).
+        """
         canvas = scatter_to_canvas(pillar, coords, batch_size, self.nx, self.ny)  # (B, C, nx, ny)
-        return self.neck(self.backbone(canvas), self.nx, self.ny)  # (B, D, nx, ny)
+        return self.neck(self.backbone(canvas), self.nx, self.ny, pad)  # (B, D, nx, ny) or (B, D, 2h-1, 2w-1)
 
     def gather_cells(self, q: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-        """Per-cell features (N, D) of q (B, D, nx, ny) at cells (N, 3)."""
-        b, d = q.shape[:2]
-        flat = q.permute(0, 2, 3, 1).reshape(b * self.nx * self.ny, d)  # (B*nx*ny, D)
-        return flat.index_select(0, linear_cell_index(cells, self.nx, self.ny))  # (N, D)
+        """Per-cell features (N, D) of q (B, D, nx, ny) at cells (N, 3) [b, ix, iy].
+
+        A map short of the grid by its replicated last row / column (`backbone_map(pad=False)`) is read
+        with the indices clamped to it: the values of the padded map.
+        """
+        b, d, h, w = q.shape
+        flat = q.permute(0, 2, 3, 1).reshape(b * h * w, d)  # (B*h*w, D)
+        if (h, w) == (self.nx, self.ny):
+            return flat.index_select(0, linear_cell_index(cells, self.nx, self.ny))  # (N, D)
+        if not (0 <= self.nx - h <= 1 and 0 <= self.ny - w <= 1):
+            raise ValueError(f"gather_cells: a ({h}, {w}) map does not fit the {self.nx} x {self.ny} grid")
+        ix, iy = cells[:, 1].clamp(max=h - 1), cells[:, 2].clamp(max=w - 1)
+        return flat.index_select(0, (cells[:, 0] * h + ix) * w + iy)  # (N, D)
 
     def forward(
         self,
@@ -159,7 +173,7 @@ class GSATNet(nn.Module):
             pillar, pillar_eval = self.pillar_encoder(features, counts, with_eval=True)  # (P, C) each
         else:
             pillar = self.pillar_encoder(features, counts)  # (P, C)
-        q_map = self.backbone_map(pillar, coords, batch_size)  # (B, D, nx, ny) without the skip
+        q_map = self.backbone_map(pillar, coords, batch_size, pad=False)  # (B, D, <=nx, <=ny) without the skip
         if include_empty:
             cells = all_cells(batch_size, self.nx, self.ny, features.device)  # (B*nx*ny, 3)
             occupied = torch.zeros(len(cells), dtype=torch.bool, device=features.device)
@@ -211,7 +225,7 @@ class GSATNet(nn.Module):
         first = self.head.encoder[0]  # Linear(D, H) + BN + ReLU + Dropout
         w, b = folded_bn(first[0].weight, first[0].bias, first[1])  # (H, D), (H,)
         hidden = torch.addmm(b, q, w.t()).view(bsz, h, w_, -1).permute(0, 3, 1, 2)  # (B, H, h, w) channels_last
-        hidden = sample_aligned(hidden, cells)  # (N, H) the x2 bilinear sample
+        hidden = self.gather_cells(upsample_aligned(hidden, self.nx, self.ny, pad=False), cells)  # (N, H) x2 bilinear
         if self.skip is not None:  # + the head's first layer of the skip at the pillars (no bias: it is in hidden)
             w_s, b_s = folded_bn(self.skip.linear.weight, None, self.skip.bn)  # (D, C_skip), (D,)
             skip = torch.relu_(torch.addmm(b_s, skip_rows, w_s.t())) @ w.t()  # (P, H)

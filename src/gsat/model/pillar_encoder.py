@@ -57,7 +57,8 @@ class SegmentMax(torch.autograd.Function):
     does; `torch.segment_reduce`'s own backward does not always split it). A mask of those rows is kept from
     the forward pass, so the backward is one gather and one product (torch's backward of the max was ~10 %
     of a CPU training step); tie counts are computed only when some segment has a tie (exactly equal rows:
-    duplicate points).
+    duplicate points). The mask is kept in the rows' dtype: comparing into it, counting its non-zero words
+    and multiplying by it cost half of what a bool mask does (its conversion and int64 sum, ~15 ms a step).
     """
 
     @staticmethod
@@ -66,10 +67,12 @@ class SegmentMax(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             owner = torch.repeat_interleave(torch.arange(len(lengths), device=lengths.device), lengths,
                                             output_size=len(rows))  # (K,) segment of each row
-            hit = rows == best.index_select(0, owner)  # (K, C) rows attaining their segment's max
+            hit = torch.empty_like(rows)  # (K, C) 1 where a row attains its segment's max, else 0
+            torch.eq(rows, best.index_select(0, owner), out=hit)
             share = None
-            if int(hit.sum()) != best.numel():  # a tie somewhere: split the gradient among the tied rows
-                ties = torch.segment_reduce(hit.to(rows.dtype), "sum", lengths=lengths, unsafe=True)  # (P, C)
+            words = hit.view(torch.int32) if hit.dtype == torch.float32 else hit  # 1.0f is a non-zero word
+            if int(torch.count_nonzero(words)) != best.numel():  # a tie: split the gradient among the tied rows
+                ties = torch.segment_reduce(hit, "sum", lengths=lengths, unsafe=True)  # (P, C)
                 share = ties.reciprocal()
             ctx.save_for_backward(hit, owner, share)
         return best
