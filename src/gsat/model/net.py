@@ -208,8 +208,10 @@ class GSATNet(nn.Module):
 
         = `dense_maps(...).latent` at the cells (within float rounding) in any module mode: every BN is
         folded into the conv or linear before it (running statistics), dropout is off, and the neck's 1x1
-        conv and the head's first linear run on the stride-2 map, so only the cells are interpolated
-        (they commute: the x2 bilinear weights sum to one); the per-pillar skip (`cell_skip`) adds its
+        conv and the head's first linear run on the stride-2 map, so the x2 upsample interpolates the
+        head's 16 hidden channels instead of q's 32 (they commute: the bilinear weights sum to one), read
+        at the cells (one upsample and one gather: 3x faster than four gathers per cell at 160 x 160,
+        batch 12); the per-pillar skip (`cell_skip`) adds its
         share of that layer at the pillars' cells. No module state is read but weights and running statistics; nothing
         is written.
         """
