@@ -143,13 +143,13 @@ class GSATNet(nn.Module):
         with the indices clamped to it: the values of the padded map.
         """
         b, d, h, w = q.shape
-        flat = q.permute(0, 2, 3, 1).reshape(b * h * w, d)  # (B*h*w, D)
-        if (h, w) == (self.nx, self.ny):
-            return flat.index_select(0, linear_cell_index(cells, self.nx, self.ny))  # (N, D)
         if not (0 <= self.nx - h <= 1 and 0 <= self.ny - w <= 1):
             raise ValueError(f"gather_cells: a ({h}, {w}) map does not fit the {self.nx} x {self.ny} grid")
-        ix, iy = cells[:, 1].clamp(max=h - 1), cells[:, 2].clamp(max=w - 1)
-        return flat.index_select(0, (cells[:, 0] * h + ix) * w + iy)  # (N, D)
+        bi, ix, iy = cells.unbind(1)
+        if (h, w) != (self.nx, self.ny):  # the replicated last row / column: read the one before it
+            ix, iy = ix.clamp(max=h - 1), iy.clamp(max=w - 1)
+        flat = q.permute(0, 2, 3, 1).reshape(b * h * w, d)  # (B*h*w, D)
+        return flat.index_select(0, (bi * h + ix) * w + iy)  # (N, D), `linear_cell_index` on the (h, w) map
 
     def forward(
         self,
