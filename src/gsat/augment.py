@@ -208,27 +208,38 @@ class AugmentRecord:
     matrix: np.ndarray  # (3, 3) A applied to points and trajectory
 
 
-def draw_augmentation(points: np.ndarray, rng: np.random.Generator, params: AugmentParams) -> AugmentRecord:
-    """Draw flip, yaw and pitch for one scan (N, >=3); always consumes 4 draws of `rng` (ablation-stable)."""
+def draw_augmentation(points: np.ndarray, rng: np.random.Generator, params: AugmentParams,
+                      ground: GroundCheck | None = None) -> AugmentRecord:
+    """Draw flip, yaw and pitch for one scan (N, >=3); always consumes 4 draws of `rng` (ablation-stable).
+
+    ground: the scan's `ground_check` when already known (a property of the raw scan: the training data
+    keeps one per sample, so RANSAC runs once per scan, not once per epoch); computed here otherwise.
+    """
     u_flip, u_yaw, u_pitch = rng.random(3)
-    ransac_rng = np.random.default_rng(rng.integers(2**63))
+    ransac_seed = rng.integers(2**63)
     flipped = bool(params.flip and u_flip < params.flip_prob)
     psi = float(params.yaw_max * (2.0 * u_yaw - 1.0)) if params.yaw else 0.0
-    ground, theta, theta_r = None, 0.0, 0.0
-    if params.pitch:
-        ground = ground_check(points, ransac_rng, params)
-        if ground.eligible:
-            theta = ground.plane.slope
-            theta_r = float(theta * (2.0 * u_pitch - 1.0))  # U[-theta, theta]
+    theta, theta_r = 0.0, 0.0
+    if not params.pitch:
+        ground = None
+    elif ground is None:
+        ground = ground_check(points, np.random.default_rng(ransac_seed), params)
+    if ground is not None and ground.eligible:
+        theta = ground.plane.slope
+        theta_r = float(theta * (2.0 * u_pitch - 1.0))  # U[-theta, theta]
     a = rot_y(theta_r) @ rot_z(psi) @ (flip_matrix() if flipped else np.eye(3))
     return AugmentRecord(flipped, psi, theta_r, theta, ground, a)
 
 
 def augment(
-    points: np.ndarray, traj: np.ndarray, rng: np.random.Generator, params: AugmentParams
+    points: np.ndarray, traj: np.ndarray, rng: np.random.Generator, params: AugmentParams,
+    ground: GroundCheck | None = None,
 ) -> tuple[np.ndarray, np.ndarray, AugmentRecord]:
-    """Augmented points (N, C) and trajectory (K, 4), same point order, and the record of what was applied."""
-    rec = draw_augmentation(points, rng, params)
+    """Augmented points (N, C) and trajectory (K, 4), same point order, and the record of what was applied.
+
+    ground: the raw scan's `ground_check`, if known (see `draw_augmentation`).
+    """
+    rec = draw_augmentation(points, rng, params, ground)
     if np.allclose(rec.matrix, np.eye(3)):
         return np.array(points, dtype=np.float32, copy=True), np.array(traj, dtype=np.float32, copy=True), rec
     return transform_points(points, rec.matrix), transform_trajectory(traj, rec.matrix), rec

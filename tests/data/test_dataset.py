@@ -66,6 +66,25 @@ def test_training_items_depend_on_seed_epoch_index_only(cache):
     np.testing.assert_array_equal(again.pillars.coords, a.pillars.coords)
 
 
+def test_ground_check_runs_once_per_scan_and_matches_a_fresh_dataset(cache, monkeypatch):
+    import gsat.data.dataset as dataset_module
+
+    cfg = _cfg()
+    params = sample_params(cfg, model_grid(cfg), train=True, labels=False)
+    calls = []
+    real = dataset_module.ground_check
+    monkeypatch.setattr(dataset_module, "ground_check", lambda *a: calls.append(1) or real(*a))
+    ds = SampleDataset(cache, ["00"], params)
+    first = [ds[(epoch, 1)] for epoch in range(3)]
+    assert len(calls) == 1 and set(ds.grounds) == {1}  # RANSAC once for the scan, not once per epoch
+    fresh = SampleDataset(cache, ["00"], params)[(2, 1)]  # another worker or a resumed run: no cache yet
+    np.testing.assert_array_equal(fresh.pillars.points, first[2].pillars.points)
+    np.testing.assert_array_equal(fresh.supervision, first[2].supervision)
+    plain = SampleDataset(cache, ["00"], sample_params(cfg, model_grid(cfg), train=False, labels=False))
+    plain[(0, 1)]
+    assert plain.grounds == {} and len(calls) == 2  # no augmentation: no ground check
+
+
 def test_plain_items_reuse_cached_grids_and_recompute_on_another_grid(cache):
     cfg = _cfg()
     grid = model_grid(cfg)

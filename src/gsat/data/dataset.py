@@ -3,7 +3,8 @@
 Every random choice of a sample is drawn from a generator seeded by (seed, epoch, index), so a sample's
 pillars and augmentation depend neither on the number of DataLoader workers, nor on the rank in DDP,
 nor on whether the run was resumed. The epoch reaches persistent workers through the sampler: indices
-are `(epoch, index)` pairs (see `EpochSampler`), never through mutable dataset state.
+are `(epoch, index)` pairs (see `EpochSampler`), never through mutable dataset state. The one exception
+is a cache: the pitch augmentation's ground check of each raw scan, seeded by (seed, index) alone.
 
 Also here: `ensure_cache` (a folder dataset -> a sample cache, unless `--data` already is one) and
 `synthetic_drive` (a tiny folder dataset: flat ground, box obstacles, a straight drive) for tests and
@@ -22,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from torch.utils.data import Dataset, Sampler
 
-from gsat.augment import AugmentParams, augment
+from gsat.augment import AugmentParams, GroundCheck, augment, ground_check
 from gsat.batching import BatchItem
 from gsat.bev import Grid, crop_points, pillar_points, project_labels
 from gsat.data.frame import DataError, Frame
@@ -35,6 +36,9 @@ log = logging.getLogger(__name__)
 
 
 # ----------------------------------------------------------------------------- parameters
+
+
+GROUND_STREAM = 7  # tag of the ground checks' generators (seed, GROUND_STREAM, index)
 
 
 @dataclass(frozen=True)
@@ -129,6 +133,7 @@ class SampleDataset(Dataset):
                     log.warning("%s: cache was prepared for a smaller grid (%.1f m); points beyond it are missing. "
                                 "Run `gsat prepare --force` with the training grid", self.cache / seq, cached.x_max)
         self.cached_grids = np.array([same[f.parent.name] for f in self.files])  # (S,) cached G/labels usable
+        self.grounds: dict[int, GroundCheck] = {}  # sample -> ground check of its raw scan (pitch), filled on use
 
     def __len__(self) -> int:
         return len(self.files)
@@ -148,6 +153,17 @@ class SampleDataset(Dataset):
                 return {k: z[k] for k in keys if k in z.files}
         except (OSError, ValueError, EOFError) as exc:
             raise DataError(f"{path}: cannot read cached sample ({exc}); run `gsat prepare --force`") from exc
+
+    def ground(self, i: int, points: np.ndarray) -> GroundCheck | None:
+        """The pitch augmentation's ground check of sample i's raw scan (N, >=3): RANSAC once per scan and
+        process (seeded by the run's seed and i), not once per epoch (~1.3 ms of ~9 ms per sample); None
+        without the pitch augmentation."""
+        if self.params.augment is None or not self.params.augment.pitch:
+            return None
+        if i not in self.grounds:
+            rng = np.random.default_rng([self.params.seed, GROUND_STREAM, i])
+            self.grounds[i] = ground_check(points, rng, self.params.augment)
+        return self.grounds[i]
 
     def __getitem__(self, key: int | tuple[int, int]) -> BatchItem:
         epoch, i = key if isinstance(key, tuple) else (0, key)
@@ -169,7 +185,7 @@ class SampleDataset(Dataset):
         if train:
             seq = np.random.SeedSequence([p.seed, p.pillar_seed, epoch, i])
             aug_rng, pil_rng = (np.random.default_rng(s) for s in seq.spawn(2))
-            points, traj, _ = augment(points, traj, aug_rng, p.augment)
+            points, traj, _ = augment(points, traj, aug_rng, p.augment, self.ground(i, points))
         else:
             pil_rng = np.random.default_rng([p.pillar_seed, i])  # the same pillars every pass
         pillars = pillar_points(points, p.grid, p.z_min, p.z_max, p.max_points, pil_rng)  # compact: (K, 7) in a batch
