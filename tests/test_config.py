@@ -61,14 +61,16 @@ def test_bad_file_names_file(tmp_path):
         config_from_dict({"train": 3})
 
 
-def test_shipped_legged_config_changes_only_its_three_settings():
+def test_shipped_legged_config_changes_only_its_four_settings():
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "configs" / "legged.yaml"
     cfg = load_config(path)
     assert cfg.supervision.past_window == 50 and cfg.model.dropout == 0.3 and cfg.model.cell_skip == "none"
+    assert (cfg.grid.length_x, cfg.grid.length_y) == (18.0, 18.0) and cfg.evaluation.length_x == 12.0
     assert Config().supervision.past_window == 0  # the paper's future-only window stays the default
-    reset = apply_overrides(cfg, ["supervision.past_window=0", "model.dropout=0.2", "model.cell_skip=pillar"])
+    reset = apply_overrides(cfg, ["supervision.past_window=0", "model.dropout=0.2", "model.cell_skip=pillar",
+                                  "grid.length_x=12", "grid.length_y=12"])
     from gsat.config import platform_config
 
     assert platform_config("legged") == load_config(path)  # the demo's and bench_quality's legged settings

@@ -275,7 +275,8 @@ def config_from_dict(values: dict | None, where: str = "config") -> Config:
 
 # The settings of the shipped per-platform configs (configs/<platform>.yaml holds the same, for `--config`):
 # what `gsat demo` and `bench_quality` train each platform with. The wheeled platform uses the defaults.
-PLATFORM_OVERRIDES = {"legged": ("supervision.past_window=50", "model.dropout=0.3", "model.cell_skip=none")}
+PLATFORM_OVERRIDES = {"legged": ("grid.length_x=18", "grid.length_y=18", "supervision.past_window=50",
+                                  "model.dropout=0.3", "model.cell_skip=none")}  # = configs/legged.yaml
 
 
 def platform_config(platform: str, base: Config | None = None) -> Config:
