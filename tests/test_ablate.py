@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import yaml
 
 from gsat.ablate import ablate, markdown_table, study_configs, summarize
 from gsat.config import Config, ConfigError
@@ -54,6 +55,9 @@ def test_tiny_loss_study_end_to_end(tmp_path):
     assert len(saved["runs"]) == 4 and all(r["cells"] > 0 for r in saved["runs"])
     assert (out / "ablation_loss.png").stat().st_size > 5_000
     assert (out / "loss" / "none" / "seed0" / "evaluation.json").is_file()
+    # best.pt is picked by the split's F1, the metric the semantic tables report (not the default min_f1)
+    stored = yaml.safe_load((out / "loss" / "none" / "seed0" / "config.yaml").read_text())
+    assert stored["train"]["select"] == "f1" and cfg.train.select == "min_f1"  # the caller's config untouched
     # a second call reuses the finished runs
     again = ablate("loss", 1, data, ["00"], ["01"], ["02"], out, cfg, epochs=1, device="cpu", progress=False)
     assert again["configs"] == summary["configs"]

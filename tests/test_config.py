@@ -91,4 +91,9 @@ def test_a_stored_config_without_a_key_whose_default_changed_gets_the_former_def
     assert config_from_dict(upgraded).model.cell_skip == "none"
     kept = with_former_defaults(config_to_dict(Config()))  # a key that is there is kept
     assert kept["model"]["cell_skip"] == "pillar"
-    assert with_former_defaults({"train": {"epochs": 3}}) == {"train": {"epochs": 3}}  # no model section: none added
+    assert with_former_defaults({"grid": {"z_min": -3}}) == {"grid": {"z_min": -3}}  # no such sections: none added
+    # best.pt of a run written before `train.select` existed was picked by the split's F1
+    assert with_former_defaults({"train": {"epochs": 3}}) == {"train": {"epochs": 3, "select": "f1"}}
+    assert Config().train.select == "min_f1"
+    with pytest.raises(ConfigError, match="train.select"):
+        apply_overrides(Config(), ["train.select=auroc"])

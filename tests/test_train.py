@@ -90,7 +90,8 @@ def test_run_directory_and_checkpoint_contents(cache, tmp_path):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [0, 1]
     for key in ("train_loss", "train_anom", "train_recon", "train_reg", "radius", "train_frac_normal",
-                "train_frac_anomalous", "val_loss", "val_precision", "val_recall", "val_f1", "val_auroc", "val_cells"):
+                "train_frac_anomalous", "val_loss", "val_precision", "val_recall", "val_f1", "val_auroc", "val_cells",
+                "val_tau_precision", "val_tau_recall", "val_tau_f1", "val_min_f1"):
         assert all(np.isfinite(r[key]) for r in rows), key
     # the sphere is re-estimated after each epoch, for the next: the centre after epoch 1 (k = 2), not after 0
     assert not rows[0]["center_updated"] and rows[1]["center_updated"]
@@ -101,8 +102,21 @@ def test_run_directory_and_checkpoint_contents(cache, tmp_path):
     assert ckpt["epoch"] == 1 and ckpt["config"] == config_to_dict(cfg)
     assert ckpt["grid"]["nx"] == 40 and ckpt["center"].shape == (8,) and ckpt["radius"] == rows[1]["radius"]
     assert torch.equal(ckpt["hypersphere"]["center"], ckpt["center"])
-    assert (run / "best.pt").is_file() and load_checkpoint(run / "best.pt")["best"]["metric"] == "val_f1"
+    assert all(r["val_min_f1"] == min(r["val_f1"], r["val_tau_f1"]) for r in rows)
+    best = load_checkpoint(run / "best.pt")["best"]
+    assert (run / "best.pt").is_file() and best["metric"] == "val_min_f1"  # train.select = min_f1 (default)
+    assert best["value"] == max(r["val_min_f1"] for r in rows)
+    assert load_checkpoint(run / "best.pt")["epoch"] == max(rows, key=lambda r: r["val_min_f1"])["epoch"]
     assert yaml.safe_load((run / "config.yaml").read_text())["train"]["seed"] == 7
+
+
+def test_selection_score_follows_train_select():
+    from gsat.train import selection_score
+
+    m = {"val_f1": 0.93, "val_tau_f1": 0.27, "val_min_f1": 0.27}  # a good split, an untrained tau head
+    assert selection_score(m, "f1") == 0.93 and selection_score(m, "tau_f1") == 0.27
+    assert selection_score(m, "min_f1") == 0.27
+    assert selection_score({"val_loss": 1.0}, "min_f1") is None  # no labels: the caller falls back to a loss
 
 
 @pytest.mark.parametrize("workers", [0, 2])

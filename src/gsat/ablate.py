@@ -5,8 +5,10 @@
 
 Each (configuration, seed) trains into OUT/<study>/<name>/seed<k> (skipped when its evaluation.json
 exists, so an interrupted ablation continues) and is evaluated on the evaluation sequences with the
-checkpoint selected on validation (best.pt). Outputs: OUT/ablation_<study>.md (mean ± std over seeds of
-precision, recall, F1 in %), OUT/ablation_<study>.json and OUT/ablation_<study>.png (bar chart).
+checkpoint selected on validation (best.pt) by the output the tables score: the hypersphere split's F1 for
+semantic labels (`train.select=f1`), the tau head's for `--gt platform` (`tau_f1`). Outputs:
+OUT/ablation_<study>.md (mean ± std over seeds of precision, recall, F1 in %), OUT/ablation_<study>.json and
+OUT/ablation_<study>.png (bar chart).
 """
 
 from __future__ import annotations
@@ -102,6 +104,8 @@ def ablate(
         raise ConfigError(f"--seeds {seeds}: need at least one seed")
     out = Path(out)
     cfg = cfg or Config()
+    cfg = copy.deepcopy(cfg)
+    cfg.train.select = "f1" if gt == "semantic" else "tau_f1"  # best.pt by the output the table scores
     configs = study_configs(study, cfg)  # validates the study name before any work
     cache = ensure_cache(Path(data), list(train_seqs) + list(val_seqs) + list(eval_seqs), out / "cache", cfg,
                          progress)

@@ -134,6 +134,10 @@ class TrainConfig:
     # recalibrated by one pass over the non-augmented training set before every hypersphere estimate: the
     # training forward is the network as it maps, and the eval-mode split needs no second backbone pass
     frozen_bn: bool = False
+    # validation metric that picks best.pt: "f1" of the hypersphere split (d <= r, the paper's protocol),
+    # "tau_f1" of the traversability head (tau >= 0.5, what maps use), or "min_f1", the smaller of the two:
+    # a checkpoint is best when both its outputs are (the split can be good before the tau head is trained)
+    select: str = "min_f1"
     device: str = "auto"  # auto | cpu | cuda | cuda:N
 
 
@@ -174,8 +178,10 @@ class Config:
 LOSS_MODES = ("none", "all_unlabeled", "anomalous_only", "normal_anomalous")
 WINDOW_UNITS = ("samples", "frames")  # what the supervision window n counts
 UNLABELED_MEANS = ("per_set", "unlabeled")  # how eq. 10 averages its normal and anomalous terms
+SELECT_METRICS = ("f1", "tau_f1", "min_f1")  # which validation F1 picks best.pt
 _CHOICES = (("loss", "mode", LOSS_MODES), ("loss", "unlabeled_mean", UNLABELED_MEANS),
-            ("supervision", "window_unit", WINDOW_UNITS))  # (section, key, allowed values) checked by _validate
+            ("supervision", "window_unit", WINDOW_UNITS),
+            ("train", "select", SELECT_METRICS))  # (section, key, allowed values) checked by _validate
 
 
 def _field_types(cls: type) -> dict[str, Any]:
@@ -287,7 +293,8 @@ def platform_config(platform: str, base: Config | None = None) -> Config:
 
 # Settings whose default changed: a stored config (a checkpoint's) that lacks one was written while the former
 # default applied, so it gets that value rather than today's default.
-FORMER_DEFAULTS = {("model", "cell_skip"): "none"}  # the per-pillar skip became the default after this key existed
+FORMER_DEFAULTS = {("model", "cell_skip"): "none",  # the per-pillar skip became the default after this key existed
+                   ("train", "select"): "f1"}  # best.pt was picked by the split's F1 before this key existed
 
 
 def with_former_defaults(values: dict) -> dict:

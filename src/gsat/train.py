@@ -60,7 +60,15 @@ from gsat.data.dataset import (
 from gsat.data.frame import DataError
 from gsat.data.kitti import atomic_write_text
 from gsat.data.ontology import load_ontology
-from gsat.evaluate import add_semantic, dense, eval_window, json_ready, latent_distance_to, result_with_rates
+from gsat.evaluate import (
+    add_platform,
+    add_semantic,
+    dense,
+    eval_window,
+    json_ready,
+    latent_distance_to,
+    result_with_rates,
+)
 from gsat.hypersphere import Hypersphere, SphereStats, hypersphere_params, latent_distance, rescale_latent
 from gsat.losses import LossParams, gsat_loss, loss_params
 from gsat.metrics import BinaryAccumulator
@@ -464,13 +472,29 @@ def train_epoch(net, loader: DataLoader, optimizer, scaler, sphere: Hypersphere,
     return sums
 
 
+SELECTION_KEYS = {"f1": "val_f1", "tau_f1": "val_tau_f1", "min_f1": "val_min_f1"}  # train.select -> best["metric"]
+
+
+def selection_score(metrics: dict, select: str) -> float | None:
+    """The validation score that picks best.pt (`train.select`); None when the epoch has no labelled F1."""
+    if "val_f1" not in metrics:
+        return None
+    return metrics[SELECTION_KEYS[select]]
+
+
 @torch.no_grad()
-def validate(net, loader: DataLoader, sphere: Hypersphere, lp: LossParams, device, window) -> dict:
-    """Validation losses and, when every sample has BEV labels, precision/recall/F1/AUROC inside the window."""
+def validate(net, loader: DataLoader, sphere: Hypersphere, lp: LossParams, device, window,
+             tau_threshold: float = 0.5) -> dict:
+    """Validation losses and, when every sample has BEV labels, precision/recall/F1/AUROC inside the window.
+
+    `val_precision/recall/f1/auroc` score the hypersphere split (d <= r, the paper's protocol);
+    `val_tau_precision/recall/f1` score the traversability head (tau >= `tau_threshold`, what maps use)
+    against the same labels and cells.
+    """
     net.eval()
     sums = dict.fromkeys(TERMS, 0.0)
     n_batches, labelled = 0, True
-    acc = BinaryAccumulator()
+    acc, acc_tau = BinaryAccumulator(), BinaryAccumulator()
     center = sphere.center.to(device)
     for batch in loader:
         batch = batch.to(device, non_blocking=True)
@@ -483,12 +507,18 @@ def validate(net, loader: DataLoader, sphere: Hypersphere, lp: LossParams, devic
             continue
         shape = (batch.batch_size, net.nx, net.ny)
         occupied = out.occupied  # the head's cells that hold points (empty cells are unknown)
+        labels = batch.labels.cpu().numpy()
         d = dense(latent_distance_to(out.latent[occupied], center), out.cells[occupied], shape)
-        add_semantic(acc, d, float(sphere.radius), batch.labels.cpu().numpy(), window)
+        add_semantic(acc, d, float(sphere.radius), labels, window)
+        tau = dense(out.tau[occupied].float(), out.cells[occupied], shape)
+        add_platform(acc_tau, tau, labels[:, window.sx, window.sy], window, tau_threshold)
     out = {f"val_{k}": v / max(n_batches, 1) for k, v in sums.items()}
     if labelled and n_batches:
         res = result_with_rates(acc)
         out.update({f"val_{k}": res[k] for k in ("precision", "recall", "f1", "auroc", "cells")})
+        res_tau = acc_tau.result()
+        out.update({f"val_tau_{k}": res_tau[k] for k in ("precision", "recall", "f1")})
+        out["val_min_f1"] = min(out["val_f1"], out["val_tau_f1"])
     return out
 
 
@@ -584,7 +614,8 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     sphere = Hypersphere.from_params(hypersphere_params(cfg.hypersphere), cfg.model.latent_dim)
     lp = loss_params(cfg.loss)
-    start, best = 0, {"metric": "val_f1" if val_loader is not None else "train_loss", "value": None, "epoch": -1}
+    select_key = SELECTION_KEYS[tc.select]
+    start, best = 0, {"metric": select_key if val_loader is not None else "train_loss", "value": None, "epoch": -1}
     if ckpt is not None:
         if grid_from_dict(ckpt["grid"]) != grid:
             raise ConfigError(f"{run / LAST}: trained on grid {ckpt['grid']}, config gives {asdict(grid)}")
@@ -663,14 +694,14 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
                         "train_positive_cells": int(sums["n_pos"]), "train_samples": int(sums["samples"])})
         if info.main:
             if val_loader is not None:
-                metrics.update(validate(net, val_loader, sphere, lp, dev, window))
+                metrics.update(validate(net, val_loader, sphere, lp, dev, window, ev.tau_threshold))
             t4 = time.perf_counter()
             metrics.update({"time_sphere_s": t3 - t2, "time_train_s": t2 - t1, "time_val_s": t4 - t3,
                             "train_samples_per_s": sums["samples"] / max(t2 - t1, 1e-9)})
             # 4. files: metrics line, last.pt every epoch, best.pt when the selection metric improved
             with open(run / METRICS_FILE, "a") as fh:
                 fh.write(json.dumps(json_ready(metrics)) + "\n")
-            score = metrics.get("val_f1")
+            score = selection_score(metrics, tc.select)
             if score is None:  # no labels: lower loss is better
                 name = "val_loss" if "val_loss" in metrics else "train_loss"
                 score = -metrics[name]
@@ -685,7 +716,8 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
             log.info("epoch %d/%d: loss %.4f (anom %.4f recon %.4f reg %.4f) r %.4f%s  %.1f samples/s",
                      epoch + 1, tc.epochs, metrics["train_loss"], metrics["train_anom"], metrics["train_recon"],
                      metrics["train_reg"], sphere.radius,
-                     f"  val F1 {metrics['val_f1']:.4f}" if "val_f1" in metrics else "",
+                     f"  val F1 {metrics['val_f1']:.4f} (tau head {metrics['val_tau_f1']:.4f})"
+                     if "val_f1" in metrics else "",
                      metrics["train_samples_per_s"])
         barrier(info)
         completed = epoch + 1
