@@ -178,8 +178,9 @@ def write_report(out: Path, inspected: dict, stages: list[dict], seconds: float)
         "'semantic': RELLIS-3D-style labels (normal = dirt, grass, asphalt, concrete, puddle, mud); "
         "'platform': the simulator's expected tau of the platform (traversable when >= 0.5). "
         "All methods are scored on exactly the same cells. GSAT: 'semantic' scores the hypersphere split "
-        "(d <= r) of best.pt, chosen by validation F1; 'platform' and the maps use the tau head of last.pt, "
-        "which keeps learning after the sphere's best epoch.").table(
+        "(d <= r) of best.pt, chosen by the smaller of the split's and the tau head's validation F1 "
+        "(train.select); 'platform' and the maps use the tau head of last.pt, which keeps learning after "
+        "the best epoch.").table(
         ["platform", "method", "ground truth", "precision", "recall", "F1", "AUROC", "cells"], rows))
     for st in stages:
         sec = Section(f"{st['platform'].capitalize()} platform")

@@ -5,8 +5,9 @@
         hypersphere pass (NON-augmented training set, eval mode, no grad):
             every k epochs: centre o = mean positive latent; every epoch: r = EMA of the mean positive distance
         train: augmented samples -> net -> gsat_loss(latent, tau, recon, q, G, occupied, o, r) -> Adam step
-        validate (eval mode, no augmentation): losses, and precision/recall/F1/AUROC when labels exist
-        RUN/metrics.jsonl += one line; RUN/last.pt; RUN/best.pt when validation F1 (or loss) improved
+        validate (eval mode, no augmentation): losses, and when labels exist precision/recall/F1/AUROC of the
+            split (d <= r) and precision/recall/F1 of the tau head (tau >= 0.5)
+        RUN/metrics.jsonl += one line; RUN/last.pt; RUN/best.pt when the `train.select` F1 (or loss) improved
 
 Run directory: config.yaml (the exact config), metrics.jsonl (one JSON object per epoch), last.pt,
 best.pt (checkpoint dict: model, optimizer, scheduler, scaler, epoch, hypersphere (centre, radius), RNG
