@@ -2,11 +2,12 @@
 
 Simulates `--frames` scans per route for each platform (world seed 7, route seeds 100-102), trains GSAT
 with the platform's shipped settings (`gsat.config.platform_config`: the defaults, those of
-configs/legged.yaml for the legged platform) for `--epochs` (best.pt by validation F1 on the third route, as the paper
-selects its model on the evaluation set), then scores best.pt against the semantic labels and the
-platform's ground truth (and last.pt against the platform truth, as the demo's maps use it), and DEM-Trav
-(platform preset) against both on the same cells; finally last.pt's and DEM-Trav's maps fused along the
-third route in the 8.1 m mapping window, against the platform truth (`*_fused_map_*`). Not a timed test: it takes
+configs/legged.yaml for the legged platform) for `--epochs` (best.pt by validation F1 on the third route,
+`train.select`, as the paper selects its model on the evaluation set), then scores best.pt against the semantic
+labels and the platform's ground truth (and last.pt against the platform truth, as the demo's maps use it), and
+DEM-Trav (platform preset) against both on the same cells; finally last.pt's and DEM-Trav's maps fused along the
+third route in the 8.1 m mapping window, against the platform truth (`*_fused_map_*`). `all_traversable_*_f1`:
+the F1 of calling every scored cell traversable, on the same cells (the base rate). Not a timed test: it takes
 minutes (about 2 min per platform at 600 frames and 10 epochs on 2 CPU cores, simulation excluded).
 
     python benchmarks/bench_quality.py --out /tmp/quality --json quality.json
@@ -24,6 +25,12 @@ KEYS = ("precision", "recall", "f1", "auroc", "cells")
 # The mapping experiment's window (paper Sec. VI-A: 8 m x 8 m at 0.15 m), 54 cells so that it is aligned with
 # the 80-cell model grid (53 cells would sit half a cell off): the `platform_map` figures.
 MAP_WINDOW = 8.1  # [m]
+
+
+def all_traversable_f1(r: dict) -> float:
+    """F1 of calling every scored cell traversable, on the cells of the result `r` (the base-rate predictor)."""
+    pos, neg = r["tp"] + r["fn"], r["fp"] + r["tn"]
+    return 2.0 * pos / (2.0 * pos + neg) if pos else 0.0
 
 
 def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, overrides: list[str],
@@ -55,6 +62,7 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
     for gt in ("semantic", "platform"):
         r = evaluate(run / "best.pt", data, ["02"], gt=gt, cache=run / "cache", progress=False, overrides=overrides)
         res.update({f"gsat_{gt}_{k}": r[k] for k in KEYS})
+        res[f"all_traversable_{gt}_f1"] = all_traversable_f1(r)  # the same cells, everything called traversable
     for gt in ("semantic", "platform"):
         r = evaluate_method("dem-trav", data, ["02"], cfg, gt=gt, cache=run / "cache", preset=platform,
                             progress=False)
@@ -63,6 +71,7 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
     r = evaluate(run / "best.pt", data, ["02"], gt="platform", cache=run / "cache", progress=False,
                  overrides=[*overrides, *window])
     res.update({f"gsat_platform_map_{k}": r[k] for k in KEYS})
+    res["all_traversable_platform_map_f1"] = all_traversable_f1(r)
     # last.pt's tau head against the platform truth, as the demo and `gsat map` use it (it keeps learning
     # after the epoch that semantic F1 picks, which calls the legged platform's low bushes anomalous)
     for key, extra in (("platform", []), ("platform_map", window)):
@@ -79,6 +88,7 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
     for method, name in (("gsat", "gsat_last"), ("dem-trav", "dem-trav")):
         r = scores.methods[method].fused.result()
         res.update({f"{name}_fused_map_{k}": r[k] for k in ("precision", "recall", "f1", "cells")})
+    res["all_traversable_fused_map_f1"] = all_traversable_f1(scores.methods["gsat"].fused.result())
     return res
 
 
