@@ -85,10 +85,10 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
                              progress=False)
     r = scores.methods["dem-trav"].platform.result()
     res.update({f"dem-trav_platform_map_{k}": r[k] for k in KEYS})
+    fused = {method: scores.methods[method].fused.result() for method in ("gsat", "dem-trav")}
     for method, name in (("gsat", "gsat_last"), ("dem-trav", "dem-trav")):
-        r = scores.methods[method].fused.result()
-        res.update({f"{name}_fused_map_{k}": r[k] for k in ("precision", "recall", "f1", "cells")})
-    res["all_traversable_fused_map_f1"] = all_traversable_f1(scores.methods["gsat"].fused.result())
+        res.update({f"{name}_fused_map_{k}": fused[method][k] for k in ("precision", "recall", "f1", "cells")})
+    res["all_traversable_fused_map_f1"] = all_traversable_f1(fused["gsat"])  # the cells both maps observed
     return res
 
 

@@ -91,7 +91,7 @@ def test_run_directory_and_checkpoint_contents(cache, tmp_path):
     assert [r["epoch"] for r in rows] == [0, 1]
     for key in ("train_loss", "train_anom", "train_recon", "train_reg", "radius", "train_frac_normal",
                 "train_frac_anomalous", "val_loss", "val_precision", "val_recall", "val_f1", "val_auroc", "val_cells",
-                "val_tau_precision", "val_tau_recall", "val_tau_f1", "val_min_f1"):
+                "val_tau_precision", "val_tau_recall", "val_tau_f1", "val_tau_auroc", "val_min_f1"):
         assert all(np.isfinite(r[key]) for r in rows), key
     # the sphere is re-estimated after each epoch, for the next: the centre after epoch 1 (k = 2), not after 0
     assert not rows[0]["center_updated"] and rows[1]["center_updated"]

@@ -103,8 +103,7 @@ def ablate(
     if seeds < 1:
         raise ConfigError(f"--seeds {seeds}: need at least one seed")
     out = Path(out)
-    cfg = cfg or Config()
-    cfg = copy.deepcopy(cfg)
+    cfg = copy.deepcopy(cfg or Config())
     cfg.train.select = "f1" if gt == "semantic" else "tau_f1"  # best.pt by the output the table scores
     configs = study_configs(study, cfg)  # validates the study name before any work
     cache = ensure_cache(Path(data), list(train_seqs) + list(val_seqs) + list(eval_seqs), out / "cache", cfg,

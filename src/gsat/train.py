@@ -6,7 +6,7 @@
             every k epochs: centre o = mean positive latent; every epoch: r = EMA of the mean positive distance
         train: augmented samples -> net -> gsat_loss(latent, tau, recon, q, G, occupied, o, r) -> Adam step
         validate (eval mode, no augmentation): losses, and when labels exist precision/recall/F1/AUROC of the
-            split (d <= r) and precision/recall/F1 of the tau head (tau >= 0.5)
+            split (d <= r) and of the tau head (tau >= 0.5)
         RUN/metrics.jsonl += one line; RUN/last.pt; RUN/best.pt when the `train.select` F1 (or loss) improved
 
 Run directory: config.yaml (the exact config), metrics.jsonl (one JSON object per epoch), last.pt,
@@ -489,8 +489,8 @@ def validate(net, loader: DataLoader, sphere: Hypersphere, lp: LossParams, devic
     """Validation losses and, when every sample has BEV labels, precision/recall/F1/AUROC inside the window.
 
     `val_precision/recall/f1/auroc` score the hypersphere split (d <= r, the paper's protocol);
-    `val_tau_precision/recall/f1` score the traversability head (tau >= `tau_threshold`, what maps use)
-    against the same labels and cells.
+    `val_tau_precision/recall/f1/auroc` score the traversability head (tau >= `tau_threshold`, what maps
+    use; AUROC of 1 - tau) against the same labels and cells.
     """
     net.eval()
     sums = dict.fromkeys(TERMS, 0.0)
@@ -518,7 +518,7 @@ def validate(net, loader: DataLoader, sphere: Hypersphere, lp: LossParams, devic
         res = result_with_rates(acc)
         out.update({f"val_{k}": res[k] for k in ("precision", "recall", "f1", "auroc", "cells")})
         res_tau = acc_tau.result()
-        out.update({f"val_tau_{k}": res_tau[k] for k in ("precision", "recall", "f1")})
+        out.update({f"val_tau_{k}": res_tau[k] for k in ("precision", "recall", "f1", "auroc")})
         out["val_min_f1"] = min(out["val_f1"], out["val_tau_f1"])
     return out
 
