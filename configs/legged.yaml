@@ -9,7 +9,7 @@
 #   of 12 m: the 12 m evaluation window and the 8 m maps then lie inside the canvas the network learned on,
 #   with their surroundings, and 3.5x as many positives lie beyond 6 m (1.5x beyond 4.5 m). Training costs
 #   ~2x per sample.
-# Measured in the README ("Quality on the simulator"): on the legged platform the window and the dropout raise
+# Measured in docs/results.md ("Settings for platforms that go almost everywhere"): on the legged platform the window and the dropout raise
 # recall against the platform truth, and the grid raises its F1 at every window; on the wheeled one the first
 # two cost semantic precision, so they are not the defaults.
 grid:

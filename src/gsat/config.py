@@ -96,7 +96,7 @@ class HypersphereConfig:
     calibrate_bn: bool = True  # BN running statistics from one pass over the data before the epoch-0 centre
     unit_radius: bool = True  # after each radius update, rescale the latent so that r = 1 (function-preserving)
     # split the unlabeled cells (eq. 9) in training by the eval-mode head's latents, in which o and r were
-    # estimated (training-mode latents lie several r further out: BN batch statistics, dropout; see README)
+    # estimated (training-mode latents lie several r further out: BN batch statistics, dropout; see docs/training.md)
     eval_split: bool = True
     # ... and by the eval-mode backbone's q of the same batch (one more forward without grad): with the
     # training-mode backbone (batch statistics) the split drifted from the eval-mode sphere over the epochs

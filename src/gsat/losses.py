@@ -14,7 +14,7 @@ Cell sets (all masks (N,) over the cells the head ran on):
                unlabeled cell then weighs the same on either side of the sphere. With per-set means, a
                cell just outside r is pushed N_n / N_a times harder than one just inside is pulled; the
                push wins while normals outnumber anomalies, and the normal share of the unlabeled cells
-               drifts towards 1/2 over the epochs whatever the terrain holds (measured in the README, before the
+               drifts towards 1/2 over the epochs whatever the terrain holds (measured in docs/training.md, before the
                split used the eval-mode backbone, which removed much of that drift).
 """
 
