@@ -29,8 +29,9 @@ MAP_WINDOW = 8.1  # [m]
 
 def all_traversable_f1(r: dict) -> float:
     """F1 of calling every scored cell traversable, on the cells of the result `r` (the base-rate predictor)."""
-    pos, neg = r["tp"] + r["fn"], r["fp"] + r["tn"]
-    return 2.0 * pos / (2.0 * pos + neg) if pos else 0.0
+    from gsat.metrics import precision_recall_f1
+
+    return precision_recall_f1(r["tp"] + r["fn"], r["fp"] + r["tn"], 0)[2]  # tp = traversable, fp = the rest
 
 
 def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, overrides: list[str],

@@ -509,9 +509,10 @@ def validate(net, loader: DataLoader, sphere: Hypersphere, lp: LossParams, devic
         shape = (batch.batch_size, net.nx, net.ny)
         occupied = out.occupied  # the head's cells that hold points (empty cells are unknown)
         labels = batch.labels.cpu().numpy()
-        d = dense(latent_distance_to(out.latent[occupied], center), out.cells[occupied], shape)
+        cells = out.cells[occupied]  # (N_occ, 3)
+        d = dense(latent_distance_to(out.latent[occupied], center), cells, shape)
         add_semantic(acc, d, float(sphere.radius), labels, window)
-        tau = dense(out.tau[occupied].float(), out.cells[occupied], shape)
+        tau = dense(out.tau[occupied].float(), cells, shape)
         add_platform(acc_tau, tau, labels[:, window.sx, window.sy], window, tau_threshold)
     out = {f"val_{k}": v / max(n_batches, 1) for k, v in sums.items()}
     if labelled and n_batches:
