@@ -14,6 +14,7 @@ from gsat.bev import (
     GridAlignmentError,
     _sort_by_cell,
     crop_points,
+    local_ground,
     pillar_points,
     pillarize,
     point_counts,
@@ -422,3 +423,40 @@ def test_point_counts():
     cnt = point_counts(pts, grid)
     assert cnt.dtype == np.int32 and cnt.shape == (2, 3)
     np.testing.assert_array_equal(cnt, [[2, 0, 0], [1, 0, 1]])
+
+
+def test_local_ground_is_the_lowest_point_within_the_radius():
+    grid = Grid.centered(3.0, 3.0, 0.15)  # 20 x 20 cells
+    cells = np.array([0, 1, 5 * 20 + 5, 5 * 20 + 7, 5 * 20 + 12])  # linear ix * ny + iy
+    z_low = np.array([0.3, -0.2, 0.8, 0.1, -1.0], np.float32)
+    ground = local_ground(cells, z_low, grid, radius=0.3)  # half-width 2 cells
+    # (0,0) and (0,1) see each other; (5,5) sees (5,7) two cells away, not (5,12); (5,12) only itself.
+    np.testing.assert_array_equal(ground, np.float32([-0.2, -0.2, 0.1, 0.1, -1.0]))
+    assert (ground <= z_low).all()
+
+
+def test_pillar_points_with_the_ground_feature_add_the_height_above_the_local_ground():
+    grid = Grid.centered(3.0, 3.0, 0.15)
+    xy = np.stack(np.meshgrid(np.linspace(-1.4, 1.4, 60), np.linspace(-1.4, 1.4, 60), indexing="ij"), -1).reshape(-1, 2)
+    slope = 0.2 * xy[:, 0]  # a ramp: 0.2 m rise per m along x
+    box = (np.abs(xy[:, 0]) < 0.3) & (np.abs(xy[:, 1]) < 0.3)
+    cloud = np.c_[xy, slope + 0.5 * box].astype(np.float32)  # a 0.5 m box on the ramp
+    plain = pillar_points(cloud, grid, seed=1)
+    pp = pillar_points(cloud, grid, seed=1, ground_radius=0.6)
+    assert (plain.n_features, pp.n_features) == (N_FEATURES, N_FEATURES + 1)
+    f7, f8 = plain.point_features(), pp.point_features()
+    np.testing.assert_array_equal(f8[:, :N_FEATURES], f7)  # eq. 4's columns unchanged
+    kpid = np.repeat(np.arange(len(pp.counts)), pp.counts)
+    np.testing.assert_allclose(f8[:, 7], pp.points[2] - pp.ground[kpid], atol=1e-6)
+    np.testing.assert_array_equal(pp.padded().features[:, :, :N_FEATURES], plain.padded().features)
+    assert pp.padded().features.shape[2] == 8 and pp.pillar_terms().shape == (len(pp.counts), 5)
+    # The box top stands ~0.5 m above the ramp's local ground; the open ramp at most rise * radius * sqrt(2).
+    cx, cy = grid.cell_centers()
+    centre = np.c_[cx[pp.coords[:, 0]], cy[pp.coords[:, 1]]]
+    top = np.abs(centre).max(axis=1) < 0.15  # the box's middle: its window holds only box cells and ramp beside
+    ramp = np.abs(centre).min(axis=1) > 1.0  # open ramp far from the box
+    height = -pp.offsets[:, 2] - pp.ground  # mean z above the local ground [m]
+    assert top.sum() >= 4 and height[top].min() > 0.4
+    assert height[ramp].max() < 0.2 * 0.6 * np.sqrt(2) + 0.02
+    empty = pillar_points(np.zeros((0, 3), np.float32), grid, ground_radius=0.6)
+    assert empty.padded().features.shape == (0, M, 8)

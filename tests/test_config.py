@@ -78,6 +78,9 @@ def test_shipped_legged_config_changes_only_its_four_settings():
     assert reset == Config()
     with pytest.raises(ConfigError, match="past_window"):
         apply_overrides(Config(), ["supervision.past_window=-1"])
+    assert Config().model.ground_radius == 0.0  # the paper's 7 point features
+    with pytest.raises(ConfigError, match="model.ground_radius"):
+        apply_overrides(Config(), ["model.ground_radius=-0.5"])
 
 
 def test_a_stored_config_without_a_key_whose_default_changed_gets_the_former_default():

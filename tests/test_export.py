@@ -43,11 +43,12 @@ def _randomize_bn(net: torch.nn.Module, seed: int = 0) -> None:
                 m.bias.data.copy_(0.3 * torch.randn(n, generator=g))
 
 
-def _checkpoint(path, length: float = 6.0, seed: int = 0, cell_skip: str | None = None):
+def _checkpoint(path, length: float = 6.0, seed: int = 0, cell_skip: str | None = None, ground_radius: float = 0.0):
     """A minimal gsat checkpoint (model, hypersphere, config, grid, epoch) of an untrained network."""
     cfg = Config()
     if cell_skip is not None:
         cfg.model.cell_skip = cell_skip
+    cfg.model.ground_radius = ground_radius
     cfg.grid.length_x = cfg.grid.length_y = length
     grid = Grid.centered(length, length, cfg.grid.resolution)
     torch.manual_seed(seed)
@@ -135,12 +136,15 @@ def test_onnx_export_of_a_checkpoint_matches_torch_and_carries_metadata(tmp_path
         export_onnx(ckpt, tmp_path / "old.onnx", opset=13)
 
 
-def test_onnx_predictor_equals_gsat_predictor(tmp_path):
-    ckpt = _checkpoint(tmp_path / "last.pt", seed=2)
+@pytest.mark.parametrize("ground_radius", [0.0, 0.6])
+def test_onnx_predictor_equals_gsat_predictor(tmp_path, ground_radius):
+    ckpt = _checkpoint(tmp_path / "last.pt", seed=2, ground_radius=ground_radius)
     torch_pred = GSATPredictor.from_checkpoint(ckpt)  # trained grid, unfused network
+    assert torch_pred.net.pillar_encoder.linear.in_features == 7 + (ground_radius > 0)
     export_onnx(ckpt, tmp_path / "gsat.onnx", points=synthetic_scan(seed=0, n_ground=15000, max_range=5.0))
     onnx_pred = OnnxPredictor(tmp_path / "gsat.onnx")
     assert onnx_pred.grid == torch_pred.grid and onnx_pred.radius == pytest.approx(torch_pred.radius)
+    assert onnx_pred.ground_radius == ground_radius
     for seed in (5, 6):  # scans the export never saw (another number of pillars)
         pts = synthetic_scan(seed=seed, n_ground=12000, max_range=5.0, height=1.0)
         want = torch_pred.predict(pts)
@@ -205,34 +209,38 @@ def test_onnx_matches_torch_on_the_real_rellis_scan(tmp_path, rellis_scan):
                        GSATPredictor.from_checkpoint(ckpt, grid).predict(pts), atol=1e-4)
 
 
-@pytest.mark.parametrize("cell_skip", ["none", "pillar", "stats"])
-def test_compact_encoder_and_cell_outputs_equal_the_padded_dense_path(cell_skip):
+@pytest.mark.parametrize(("cell_skip", "ground_radius"), [("none", 0.0), ("pillar", 0.0), ("stats", 0.0),
+                                                         ("pillar", 0.45), ("stats", 0.45)])
+def test_compact_encoder_and_cell_outputs_equal_the_padded_dense_path(cell_skip, ground_radius):
     torch.manual_seed(4)
     grid = Grid.centered(4.5, 3.0, 0.15)
-    net = GSATNet(grid.nx, grid.ny, cell_skip=cell_skip).eval()
+    net = GSATNet(grid.nx, grid.ny, in_features=7 + (ground_radius > 0), cell_skip=cell_skip).eval()
     _randomize_bn(net, 4)
     fused = fuse_for_inference(net)
     center = torch.randn(net.latent_dim)
     from gsat.bev import pillar_points
 
-    pp = pillar_points(synthetic_scan(seed=3, n_ground=20000, max_range=3.0, height=1.0), grid)
+    pp = pillar_points(synthetic_scan(seed=3, n_ground=20000, max_range=3.0, height=1.0), grid,
+                       ground_radius=ground_radius)
     assert pp.counts.max() == 32 and pp.counts.min() == 1  # capped and single-point pillars
     pil = pp.padded()
+    assert pil.features.shape[2] == 7 + (ground_radius > 0)
+    offsets = torch.from_numpy(pp.pillar_terms())  # (P, 4 or 5)
     counts = torch.from_numpy(pil.counts.astype(np.int64))
     coords = torch.from_numpy(pil.coords.astype(np.int64))
     coords = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
     with torch.inference_mode():
         want = fused.encode_pillars(torch.from_numpy(pil.features), counts)
-        got = fused.encode_pillar_points(torch.from_numpy(pp.points.T), torch.from_numpy(pp.offsets), counts)
+        got = fused.encode_pillar_points(torch.from_numpy(pp.points.T), offsets, counts)
         torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
         rows, by_count, widths = pp.slot_order()
         assert sorted(rows.tolist()) == list(range(pp.points.shape[1])) and widths[0] == len(pp.counts)
         slot_major = torch.from_numpy(np.take(pp.points, rows, axis=1).T)
-        got_slots = fused.encode_pillar_points(slot_major, torch.from_numpy(pp.offsets), counts,
+        got_slots = fused.encode_pillar_points(slot_major, offsets, counts,
                                                (torch.from_numpy(by_count), widths.tolist()))
         torch.testing.assert_close(got_slots, got, atol=1e-6, rtol=0)
         dense = net.dense_maps(torch.from_numpy(pil.features), coords, counts, 1, center, True)
-        z, tau, dist = fused.cell_outputs(got, torch.from_numpy(pp.cell_index()), center, torch.from_numpy(pp.offsets))
+        z, tau, dist = fused.cell_outputs(got, torch.from_numpy(pp.cell_index()), center, offsets)
     ix, iy = coords[:, 1], coords[:, 2]
     torch.testing.assert_close(tau, dense.tau[0, ix, iy], atol=1e-5, rtol=0)
     torch.testing.assert_close(dist, dense.distance[0, ix, iy], atol=1e-5, rtol=0)

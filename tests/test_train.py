@@ -79,6 +79,23 @@ def test_one_epoch_lowers_the_loss(cache, tmp_path):
     assert after < 0.95 * before, (before, after)
 
 
+def test_the_ground_feature_trains_and_maps_with_eight_point_features(cache, tmp_path):
+    from gsat.predict import GSATPredictor
+
+    cfg = tiny_cfg()
+    cfg.model.ground_radius = 0.6
+    train(cache, ["00"], ["01"], tmp_path / "run", cfg, device="cpu", epochs=1, progress=False)
+    net, _ = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))
+    assert net.pillar_encoder.linear.in_features == 8
+    item = SampleDataset(cache, ["01"], sample_params(cfg, model_grid(cfg), train=True))[0]
+    assert item.pillars.n_features == 8 and item.pillars.ground is not None
+    pred = GSATPredictor.from_checkpoint(tmp_path / "run" / "last.pt")
+    assert pred.ground_radius == 0.6
+    scan = np.load(sorted((cache / "01").glob("*.npz"))[0])["points"]
+    layers = pred.predict(scan)
+    assert np.isfinite(layers.traversability[layers.observed]).all() and layers.observed.sum() > 100
+
+
 def test_run_directory_and_checkpoint_contents(cache, tmp_path):
     cfg = tiny_cfg()
     cfg.hypersphere.center_every = 2

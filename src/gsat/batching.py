@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from gsat.bev import N_FEATURES, Grid, PillarPoints, Pillars
+from gsat.bev import Grid, PillarPoints, Pillars
 
 
 @dataclass
@@ -92,7 +92,10 @@ def collate(
     coords = torch.from_numpy(np.concatenate([b[:, None], xy], axis=1))  # (P_total, 3)
     if isinstance(pillars[0], PillarPoints):  # the rows written in place: no per-sample arrays to concatenate
         sizes_k = np.array([p.points.shape[1] for p in pillars])  # (B,) kept points per sample
-        rows = np.empty((int(sizes_k.sum()), N_FEATURES), dtype=np.float32)  # (K_total, 7)
+        n_feat = {p.n_features for p in pillars}
+        if len(n_feat) > 1:
+            raise ValueError("collate: samples with and without the local ground feature in one batch")
+        rows = np.empty((int(sizes_k.sum()), n_feat.pop()), dtype=np.float32)  # (K_total, 7 or 8)
         for p, lo, n in zip(pillars, np.cumsum(sizes_k) - sizes_k, sizes_k, strict=True):
             p.point_features(out=rows[lo:lo + n])
         features = torch.from_numpy(rows)

@@ -160,7 +160,7 @@ def _stage_times(scan: BenchScan, pred, backend: str) -> dict[str, float]:
     else:
         counts = torch.from_numpy(pp.counts.astype(np.int64))
         with torch.inference_mode():
-            offsets = torch.from_numpy(pp.offsets)
+            offsets = torch.from_numpy(pp.pillar_terms())
             pillar = pred.net.encode_pillar_points(torch.from_numpy(pp.points.T), offsets, counts)
             _, tau, dist = pred.net.cell_outputs(pillar, torch.from_numpy(pp.cell_index()), pred.center, offsets)
         tau, dist = tau.numpy(), dist.numpy()

@@ -9,10 +9,13 @@ import numpy as np
 
 from gsat.data.ontology import ANOMALOUS, NORMAL, UNKNOWN
 
-N_FEATURES = 7  # x_l, y_l, z, x_c, y_c, z_c, sigma_z
+N_FEATURES = 7  # x_l, y_l, z, x_c, y_c, z_c, sigma_z (eq. 4); 8 with the local ground height (`local_ground`)
 _BLAS_ROWS = 12288  # rows per sgemm call: 7 * 12288 * 3 <= 65536 * 4, OpenBLAS's threading threshold
 # (3, 7) copies a point's [x_l, y_l, z] into feature columns 0-2 and 3-5.
 _SPREAD = np.array([[1, 0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 1, 0, 0], [0, 0, 1, 0, 0, 1, 0]], dtype=np.float32)
+# (3, 8) the same, and z also into column 7 (z - ground, the ground subtracted per pillar).
+_SPREAD_GROUND = np.array([[1, 0, 0, 1, 0, 0, 0, 0], [0, 1, 0, 0, 1, 0, 0, 0], [0, 0, 1, 0, 0, 1, 0, 1]],
+                          dtype=np.float32)
 
 
 class GridAlignmentError(ValueError):
@@ -214,32 +217,48 @@ class PillarPoints:
     grid: Grid
     max_points: int
     _cells: np.ndarray | None = field(default=None, repr=False)  # (P,) int64 linear index, see `cell_index`
+    ground: np.ndarray | None = None  # (P,) float32 local ground height [m] (`local_ground`): 8th feature z - ground
+
+    @property
+    def n_features(self) -> int:
+        """Point features per point: 7 (eq. 4), or 8 with the height above the local ground."""
+        return N_FEATURES + (self.ground is not None)
+
+    def pillar_terms(self) -> np.ndarray:
+        """Per-pillar constants (P, 4 or 5) float32 [-mean x_l, -mean y_l, -mean z, sigma_z(, -ground)].
+
+        A point's features are [x_l, y_l, z] spread to their columns plus these (`point_features`), which
+        lets the BN-folded encoder split its linear layer into a per-point and a per-pillar term.
+        """
+        if self.ground is None:
+            return self.offsets
+        return np.concatenate([self.offsets, -self.ground[:, None]], axis=1)
 
     def point_features(self, out: np.ndarray | None = None) -> np.ndarray:
-        """Features (K, 7) float32 of the kept points, pillar-major, in the columns of `padded()`.
+        """Features (K, F) float32 of the kept points, pillar-major, in the columns of `padded()` (F = n_features).
 
-        out: a C-contiguous (K, 7) float32 array to write them into (a batch's rows), returned.
+        out: a C-contiguous (K, F) float32 array to write them into (a batch's rows), returned.
         """
         from scipy.linalg.blas import sgemm  # local: keeps `import gsat.bev` light
 
         n_pil = len(self.counts)
-        k = int(self.points.shape[1])
-        if out is not None and (out.shape != (k, N_FEATURES) or out.dtype != np.float32
-                                or not out.flags.c_contiguous):
-            raise ValueError(f"point_features: out must be C-contiguous float32 ({k}, {N_FEATURES}), "
+        k, nf = int(self.points.shape[1]), self.n_features
+        if out is not None and (out.shape != (k, nf) or out.dtype != np.float32 or not out.flags.c_contiguous):
+            raise ValueError(f"point_features: out must be C-contiguous float32 ({k}, {nf}), "
                              f"got {out.dtype} {out.shape}")
         if n_pil == 0:
-            return np.zeros((0, N_FEATURES), np.float32) if out is None else out
-        table = np.zeros((n_pil, N_FEATURES), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0]
-        table[:, 3:] = self.offsets
+            return np.zeros((0, nf), np.float32) if out is None else out
+        table = np.zeros((n_pil, nf), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0 (z)]
+        table[:, 3:] = self.pillar_terms()
+        spread = _SPREAD if self.ground is None else _SPREAD_GROUND
         kpid = np.repeat(np.arange(n_pil), self.counts.astype(np.int64))  # (K,) pillar of each kept point
-        # Rows (K, 7) = table[kpid] + [xl yl z] @ _SPREAD by BLAS (exact: products with 1 and 0), in blocks
+        # Rows (K, F) = table[kpid] + [xl yl z] @ spread by BLAS (exact: products with 1 and 0), in blocks
         # small enough that OpenBLAS stays on this thread (its spinning helpers stall a loaded machine).
         pts = self.points
-        feat = np.take(table, kpid, axis=0, out=out)  # (K, 7)
+        feat = np.take(table, kpid, axis=0, out=out)  # (K, F)
         for i in range(0, len(kpid), _BLAS_ROWS):
             blk = slice(i, i + _BLAS_ROWS)
-            sgemm(1.0, _SPREAD.T, pts[:, blk].T, beta=1.0, c=feat[blk].T, trans_b=1, overwrite_c=1)
+            sgemm(1.0, spread.T, pts[:, blk].T, beta=1.0, c=feat[blk].T, trans_b=1, overwrite_c=1)
         return feat
 
     @property
@@ -248,18 +267,19 @@ class PillarPoints:
         return self.point_features()
 
     def padded(self) -> Pillars:
-        """The zero-padded pillar tensor (P, M, 7) of eq. 4: [x_l, y_l, z, x_l - mean, y_l - mean, z - mean, sigma]."""
-        m, n_pil = self.max_points, len(self.counts)
+        """The zero-padded pillar tensor (P, M, F) of eq. 4: [x_l, y_l, z, x_l - mean, y_l - mean, z - mean, sigma]
+        (and z - ground with `ground`)."""
+        m, n_pil, nf = self.max_points, len(self.counts), self.n_features
         if n_pil == 0:
-            return Pillars(np.zeros((0, m, N_FEATURES), np.float32), self.coords, self.counts, self.grid)
+            return Pillars(np.zeros((0, m, nf), np.float32), self.coords, self.counts, self.grid)
         counts = self.counts.astype(np.int64)
         kept_start = np.cumsum(counts) - counts  # (P,) first kept point of each pillar
         kpid = np.repeat(np.arange(n_pil), counts)  # (K,) pillar of each kept point
         slot = (np.arange(0, n_pil * m, m) - kept_start)[kpid]  # kept point j of pillar p -> row p * M + j
         slot += np.arange(len(kpid))
         feat = self.point_features()
-        features = np.zeros((n_pil, m, N_FEATURES), dtype=np.float32)
-        row = np.dtype((np.void, 4 * N_FEATURES))  # one 28-byte feature row, scattered as a unit
+        features = np.zeros((n_pil, m, nf), dtype=np.float32)
+        row = np.dtype((np.void, 4 * nf))  # one 28- (32-) byte feature row, scattered as a unit
         np.put(features.view(row).reshape(-1), slot, feat.view(row).reshape(-1))
         return Pillars(features=features, coords=self.coords, counts=self.counts, grid=self.grid)
 
@@ -293,12 +313,14 @@ def pillar_points(
     z_max: float = 2.0,
     max_points: int = 32,
     seed: int | np.random.Generator | None = 0,
+    ground_radius: float = 0.0,
 ) -> PillarPoints:
     """Crop points (N, >=3) to the grid and z range, group them into pillars, keep a seeded random subset of M.
 
     Pillar means, sigma_z and z_max are taken over all points of the pillar, before the cap to M. The subset
     (and the order of the points in a pillar) depends on the seed and on the points, not on their order
-    in the input: a permuted cloud gives the same pillars bit for bit (`point_ranks`).
+    in the input: a permuted cloud gives the same pillars bit for bit (`point_ranks`). ground_radius > 0 [m]
+    also gives each pillar its local ground height (`local_ground`, the 8th feature z - ground).
     """
     m = int(max_points)
     nx, ny, res = grid.nx, grid.ny, grid.resolution
@@ -310,7 +332,8 @@ def pillar_points(
     n = len(idx)
     if n == 0:
         return PillarPoints(np.zeros((3, 0), np.float32), np.zeros(0, np.int32), np.zeros((0, 2), np.int32),
-                            np.zeros((0, 4), np.float32), np.zeros(0, np.float32), grid, m)
+                            np.zeros((0, 4), np.float32), np.zeros(0, np.float32), grid, m,
+                            ground=np.zeros(0, np.float32) if ground_radius > 0 else None)
 
     # Cell index as in Grid.cell_index (float32), capped against rounding just below x_max. Only the
     # cropped points' keys are used, so garbage (and silenced warnings) from NaN or far points do not matter.
@@ -361,6 +384,10 @@ def pillar_points(
         top = top[cells]  # (P,) highest z [m]
     else:
         top = np.maximum.reduceat(pts[2], starts)
+    ground = None
+    if ground_radius > 0:
+        low = np.minimum.reduceat(pts[2], starts)  # (P,) lowest z [m] of each pillar, before the cap
+        ground = local_ground(cells, low, grid, ground_radius)
 
     # The first min(count, M) sorted points of each pillar are kept (a random subset: random order in a cell).
     kept_counts = np.minimum(counts, m)  # (P,)
@@ -375,7 +402,23 @@ def pillar_points(
     coords = np.empty((n_pil, 2), dtype=np.int32)  # [ix, iy] by // and - (np.divmod is not vectorized)
     coords[:, 0] = cells // ny
     coords[:, 1] = cells - coords[:, 0] * ny
-    return PillarPoints(pts, kept_counts.astype(np.int32), coords, offsets, top, grid, m, cells)
+    return PillarPoints(pts, kept_counts.astype(np.int32), coords, offsets, top, grid, m, cells, ground)
+
+
+def local_ground(cells: np.ndarray, z_low: np.ndarray, grid: Grid, radius: float) -> np.ndarray:
+    """Local ground height (P,) float32 [m] of pillars: the lowest z_low (P,) in a square of half-width radius.
+
+    cells (P,) are the pillars' linear indices ix * ny + iy. Each pillar's window holds the pillar itself, so
+    z - ground >= 0 for its lowest point. A step's top lies above the ground at its foot, a slope's cells
+    only tan(slope) * radius above theirs: the height a DEM filter's step and roughness see, as one feature.
+    """
+    from scipy.ndimage import minimum_filter  # local: keeps `import gsat.bev` light
+
+    half = max(1, int(round(radius / grid.resolution)))  # [cells]
+    dense = np.full(grid.nx * grid.ny, np.inf, dtype=np.float32)
+    dense[cells] = z_low
+    low = minimum_filter(dense.reshape(grid.nx, grid.ny), size=2 * half + 1, mode="constant", cval=np.inf)
+    return low.reshape(-1)[cells]
 
 
 def pillarize(

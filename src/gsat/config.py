@@ -70,6 +70,9 @@ class ModelConfig:
     # and x2 upsampling blur one-cell obstacles into the ground): pillar (the pillar features, default) |
     # stats (each pillar's mean x_l, y_l, z and sigma_z) | none (the authors' layout); 0 on empty cells
     cell_skip: str = "pillar"
+    # > 0: an 8th point feature, each point's height above the local ground (the lowest point within this
+    # half-width [m], `gsat.bev.local_ground`), beside eq. 4's absolute z; 0: the paper's 7 features
+    ground_radius: float = 0.0  # [m]
     empty_cells_unknown: bool = True  # maps mark cells without points unknown
 
 
@@ -254,6 +257,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("grid.z_min must be below grid.z_max")
     if cfg.pillars.max_points < 1:
         raise ConfigError("pillars.max_points: must be at least 1")
+    if cfg.model.ground_radius < 0:
+        raise ConfigError("model.ground_radius: must be >= 0 [m] (0: the paper's 7 point features)")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 0:
         raise ConfigError("train.batch_size must be >= 1 and train.epochs >= 0")
     if not 0.0 <= cfg.hypersphere.radius_momentum <= 1.0:

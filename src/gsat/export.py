@@ -139,9 +139,13 @@ class FusedGSATNet(nn.Module):
             self.register_buffer("latent_shift", (bn.bias - bn.running_mean * scale).detach().clone())
         # Compact encoder (`encode_pillar_points`): W f = (W_p + W_c) [x_l y_l z] + W_c (-mean) + w_s sigma_z for
         # f = [p, p - mean, sigma_z], and the per-pillar part is constant over the pillar's points.
-        w = self.point_linear.weight.detach()  # (C, 7)
-        self.register_buffer("point_weight_t", (w[:, 0:3] + w[:, 3:6]).t().contiguous())  # (3, C) per point
-        self.register_buffer("pillar_weight_t", w[:, 3:7].t().contiguous())  # (4, C) on [-mean, sigma_z]
+        # With the 8th feature z - ground: + w_g z per point and w_g (-ground) per pillar.
+        w = self.point_linear.weight.detach()  # (C, 7 or 8)
+        per_point = w[:, 0:3] + w[:, 3:6]  # (C, 3)
+        if w.shape[1] == 8:
+            per_point[:, 2] += w[:, 7]
+        self.register_buffer("point_weight_t", per_point.t().contiguous())  # (3, C) per point
+        self.register_buffer("pillar_weight_t", w[:, 3:].t().contiguous())  # (4 or 5, C) on [-mean, sigma_z(, -g)]
         # The two 1x1 convs as linear layers on the (h*w, C) rows of the channels_last stride-2 map.
         self.register_buffer("neck_weight", self.neck[0].weight.detach()[:, :, 0, 0].clone())  # (D, C)
         quarter = 0.25 * self.cell_linear.weight.detach()[:, :, 0, 0]  # (H, D): / 4 of the 4-tap mean folded in
@@ -181,9 +185,10 @@ class FusedGSATNet(nn.Module):
                              slots: tuple[torch.Tensor, list[int]] | None = None) -> torch.Tensor:
         """Pillar features (P, C) straight from `gsat.bev.PillarPoints` (no padded tensor); = encode_pillars.
 
-        points (K, 3) [x_l, y_l, z] of the kept points, pillar-major, offsets (P, 4) [-mean x_l, -mean y_l,
-        -mean z, sigma_z], counts (P,): the linear layer splits into a per-point and a per-pillar term, and
-        the max over a pillar's points commutes with adding its constant (float rounding: ~1e-7 apart).
+        points (K, 3) [x_l, y_l, z] of the kept points, pillar-major, offsets (P, 4 or 5) [-mean x_l, -mean
+        y_l, -mean z, sigma_z(, -ground)] (`PillarPoints.pillar_terms`), counts (P,): the linear layer splits
+        into a per-point and a per-pillar term, and the max over a pillar's points commutes with adding its
+        constant (float rounding: ~1e-7 apart).
         With slots = (by_count (P,), widths) of `PillarPoints.slot_order`, points are in that slot-major
         order and the max runs over contiguous slot blocks (the same values; ~2x faster on a full scan).
         """
@@ -384,10 +389,12 @@ def predictor_metadata(predictor, source: str = "") -> dict[str, str]:
         "radius": float(predictor.radius),
         "z_min": float(predictor.z_range[0]), "z_max": float(predictor.z_range[1]),
         "max_points": int(predictor.max_points),
+        "ground_radius": float(getattr(predictor, "ground_radius", 0.0)),
         "empty_unknown": bool(predictor.empty_unknown),
         "gsat_version": __version__,
         "source": str(source),
-        "inputs": "features (P,M,7) float32; coords (P,2) int64 [ix,iy]; counts (P,) int64",
+        "inputs": f"features (P,M,{7 + (getattr(predictor, 'ground_radius', 0.0) > 0)}) float32; "
+                  "coords (P,2) int64 [ix,iy]; counts (P,) int64",
         "outputs": "tau (nx,ny); distance (nx,ny); latent (nx,ny,L); NaN on empty cells",
     }
     return {k: v if isinstance(v, str) else json.dumps(v) for k, v in values.items()}

@@ -50,6 +50,7 @@ class SampleParams:
     z_max: float = 2.0  # [m]
     max_points: int = 32  # M points per pillar
     pillar_seed: int = 0  # seed of the pillar subsets
+    ground_radius: float = 0.0  # [m] > 0: the 8th point feature, height above the local ground
     footprint_length: float = 1.2  # [m]
     footprint_width: float = 1.0  # [m]
     augment: AugmentParams | None = None  # None: no augmentation (validation, hypersphere passes, evaluation)
@@ -66,8 +67,9 @@ def sample_params(cfg, grid: Grid, train: bool, labels: bool = True, seed: int |
         aug = None  # Table II "w/o augmentation": the same samples as validation, no draws
     return SampleParams(
         grid=grid, z_min=cfg.grid.z_min, z_max=cfg.grid.z_max, max_points=cfg.pillars.max_points,
-        pillar_seed=cfg.pillars.seed, footprint_length=cfg.supervision.footprint_length,
-        footprint_width=cfg.supervision.footprint_width, augment=aug, labels=labels,
+        pillar_seed=cfg.pillars.seed, ground_radius=cfg.model.ground_radius,
+        footprint_length=cfg.supervision.footprint_length, footprint_width=cfg.supervision.footprint_width,
+        augment=aug, labels=labels,
         seed=cfg.train.seed if seed is None else int(seed),
     )
 
@@ -188,7 +190,8 @@ class SampleDataset(Dataset):
             points, traj, _ = augment(points, traj, aug_rng, p.augment, self.ground(i, points))
         else:
             pil_rng = np.random.default_rng([p.pillar_seed, i])  # the same pillars every pass
-        pillars = pillar_points(points, p.grid, p.z_min, p.z_max, p.max_points, pil_rng)  # compact: (K, 7) in a batch
+        pillars = pillar_points(points, p.grid, p.z_min, p.z_max, p.max_points, pil_rng,
+                                p.ground_radius)  # compact: (K, 7 or 8) in a batch
         if use_cache:
             g = arr["supervision"]  # (nx, ny) float32, -1 unvisited
         else:

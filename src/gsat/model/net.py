@@ -309,6 +309,7 @@ def build_model(cfg, nx: int, ny: int) -> GSATNet:
     return GSATNet(
         nx,
         ny,
+        in_features=7 + (cfg.ground_radius > 0),
         pillar_channels=cfg.pillar_channels,
         backbone_channels=cfg.backbone_channels,
         feature_dim=cfg.feature_dim,
