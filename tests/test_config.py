@@ -81,6 +81,9 @@ def test_shipped_legged_config_changes_only_its_four_settings():
     assert Config().model.ground_radius == 0.0  # the paper's 7 point features
     with pytest.raises(ConfigError, match="model.ground_radius"):
         apply_overrides(Config(), ["model.ground_radius=-0.5"])
+    assert Config().loss.split_scale == 1.0  # eq. 9 splits at the radius
+    with pytest.raises(ConfigError, match="loss.split_scale"):
+        apply_overrides(Config(), ["loss.split_scale=0"])
 
 
 def test_a_stored_config_without_a_key_whose_default_changed_gets_the_former_default():

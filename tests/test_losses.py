@@ -54,6 +54,11 @@ def test_masks_of_positive_normal_anomalous_and_empty_cells():
         cell_sets(TARGET, OCCUPIED, d, None, "anomalous_only")
     with pytest.raises(ValueError):
         cell_sets(TARGET, OCCUPIED, d, 1.0, "bogus")
+    wide = cell_sets(TARGET, OCCUPIED, d, 1.0, "normal_anomalous", split_scale=2.5)  # d = 0.5, 3, 2 unlabeled
+    assert wide.normal.tolist() == [0, 0, 1, 0, 1, 0, 0]  # the split moves out to split_scale * r
+    assert wide.anomalous.tolist() == [0, 0, 0, 1, 0, 0, 0]
+    with pytest.raises(ValueError, match="split_scale"):
+        LossParams(split_scale=0.0)
 
 
 def test_each_term_matches_a_hand_computation():

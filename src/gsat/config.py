@@ -88,6 +88,9 @@ class LossConfig:
     include_empty: bool = False  # supervise cells without points as unlabeled (the paper does)
     recon_standardize: bool = True  # eq. 11 target: detached q z-scored per feature over the batch
     unlabeled_mean: str = "per_set"  # eq. 10's normal and anomalous terms: per-set means (paper) | "unlabeled"
+    # the training split (eq. 9): unlabeled cells with d <= split_scale * r are normal; 1 = the paper. Maps,
+    # validation and evaluation keep d <= r
+    split_scale: float = 1.0
 
 
 @dataclass
@@ -257,6 +260,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("grid.z_min must be below grid.z_max")
     if cfg.pillars.max_points < 1:
         raise ConfigError("pillars.max_points: must be at least 1")
+    if cfg.loss.split_scale <= 0:
+        raise ConfigError("loss.split_scale: must be positive (1: the paper's split at the radius)")
     if cfg.model.ground_radius < 0:
         raise ConfigError("model.ground_radius: must be >= 0 [m] (0: the paper's 7 point features)")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 0:

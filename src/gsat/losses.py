@@ -40,8 +40,11 @@ class LossParams:
     include_empty: bool = False
     recon_standardize: bool = True
     unlabeled_mean: str = "per_set"
+    split_scale: float = 1.0  # unlabeled cells with d <= split_scale * r are normal (eq. 9: 1)
 
     def __post_init__(self):
+        if self.split_scale <= 0:
+            raise ValueError(f"split_scale must be positive, got {self.split_scale}")
         if self.mode not in LOSS_MODES:
             raise ValueError(f"loss mode '{self.mode}' is not one of {', '.join(LOSS_MODES)}")
         if self.unlabeled_mean not in UNLABELED_MEANS:
@@ -59,6 +62,7 @@ def loss_params(cfg) -> LossParams:
         include_empty=cfg.include_empty,
         recon_standardize=cfg.recon_standardize,
         unlabeled_mean=cfg.unlabeled_mean,
+        split_scale=cfg.split_scale,
     )
 
 
@@ -112,8 +116,12 @@ def cell_sets(
     radius: float | None,
     mode: str = "normal_anomalous",
     include_empty: bool = False,
+    split_scale: float = 1.0,
 ) -> CellSets:
-    """Positive / unlabeled / normal / anomalous masks (N,) from G per cell (N,) and distances (N,)."""
+    """Positive / unlabeled / normal / anomalous masks (N,) from G per cell (N,) and distances (N,).
+
+    The unlabeled cells split at split_scale * radius (eq. 9: at the radius itself).
+    """
     if mode not in LOSS_MODES:
         raise ValueError(f"loss mode '{mode}' is not one of {', '.join(LOSS_MODES)}")
     positive = target >= 0.0  # G != -1 (G is -1 or a mean tau in [0, 1])
@@ -125,7 +133,7 @@ def cell_sets(
         return CellSets(positive, unlabeled, none, unlabeled)
     if radius is None:
         raise RuntimeError(f"loss mode '{mode}' needs the hypersphere radius: run the radius pass first")
-    normal, anomalous = split_unlabeled(distance, unlabeled, radius)
+    normal, anomalous = split_unlabeled(distance, unlabeled, split_scale * radius)
     if mode == "anomalous_only":
         normal = none
     return CellSets(positive, unlabeled, normal, anomalous)
@@ -209,7 +217,7 @@ def gsat_loss(
     latent, tau_pred, recon, q = latent.float(), tau_pred.float(), recon.float(), q.float()
     sq = (latent - center.to(device=latent.device, dtype=torch.float32)).pow(2).sum(dim=1)  # (N,)
     dist = sq.detach().sqrt() if split_distance is None else split_distance.detach().float()
-    sets = cell_sets(target, occupied, dist, radius, params.mode, params.include_empty)
+    sets = cell_sets(target, occupied, dist, radius, params.mode, params.include_empty, params.split_scale)
     anom = anomaly_loss(sq, sets, params.zeta, params.unlabeled_mean)
     rec = reconstruction_loss(recon, q, sets.positive, params.recon_standardize, recon_rows)
     reg = regression_loss(tau_pred, target, sets)
