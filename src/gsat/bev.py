@@ -14,8 +14,7 @@ _BLAS_ROWS = 12288  # rows per sgemm call: 7 * 12288 * 3 <= 65536 * 4, OpenBLAS'
 # (3, 7) copies a point's [x_l, y_l, z] into feature columns 0-2 and 3-5.
 _SPREAD = np.array([[1, 0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 1, 0, 0], [0, 0, 1, 0, 0, 1, 0]], dtype=np.float32)
 # (3, 8) the same, and z also into column 7 (z - ground, the ground subtracted per pillar).
-_SPREAD_GROUND = np.array([[1, 0, 0, 1, 0, 0, 0, 0], [0, 1, 0, 0, 1, 0, 0, 0], [0, 0, 1, 0, 0, 1, 0, 1]],
-                          dtype=np.float32)
+_SPREAD_GROUND = np.concatenate([_SPREAD, np.float32([[0], [0], [1]])], axis=1)
 
 
 class GridAlignmentError(ValueError):
