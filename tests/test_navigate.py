@@ -143,8 +143,8 @@ def test_evaluation_refuses_the_training_world(tmp_path):
 
 
 def _result(success: bool, collisions: int, length: float, t: float, reason: str) -> TrialResult:
-    return TrialResult(success, reason, collisions, np.zeros((collisions, 2)), length, t, np.zeros((1, 3)), 0, 0, 1,
-                       {})
+    return TrialResult(success, reason, collisions, np.zeros((collisions, 2)), ["rubble"] * collisions, length, t,
+                       np.zeros((1, 3)), 0, 0, 1, {})
 
 
 def test_summary_and_table_iii():
@@ -156,6 +156,7 @@ def test_summary_and_table_iii():
     assert s["path_length_m"] == pytest.approx(21.0) and s["time_s"] == pytest.approx(45.0)
     assert s["time_all_s"] == pytest.approx(60.0)
     assert s["reasons"] == "goal:2,stuck:1"
+    assert s["collided_with"] == "rubble:4"
     table = table_iii({"dem-trav": s, "gsat": summarise(res[:1])})
     lines = table.splitlines()
     assert lines[0].startswith("| Method | Success | Avg. collisions")

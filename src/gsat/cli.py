@@ -373,6 +373,9 @@ def cmd_navigate(args) -> int:
                       audit=args.audit)
     print(result.get("table") or json.dumps({k: v for k, v in result.items() if not isinstance(v, list)},
                                             indent=2, default=str))
+    for name in result.get("methods", []):
+        print(f"{name}: failures {result.get(f'{name}_reasons') or '-'}; collisions with "
+              f"{result.get(f'{name}_collided_with') or '-'}")
     if "audit_table" in result:
         print("\nLocal maps against the truth (single scans; false obstacles / missed obstacles):\n"
               + result["audit_table"])

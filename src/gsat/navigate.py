@@ -27,7 +27,8 @@ Protocol
   costmap (threshold 0.5, unknown free) -> DWA towards the next local goal -> platform model; collisions
   against the truth, recovery, failure when recovery fails (see gsat.sim.nav).
 - Report per method: success N/trials, average collisions (over all trials), path length [m] and time [s]
-  (means over the successful trials; `_all` variants over every trial), failure reasons; with `audit`
+  (means over the successful trials; `_all` variants over every trial), failure reasons, what the
+  collisions touched (object class, 'slope or step' or 'world edge'); with `audit`
   (`gsat navigate --audit`) also how each method's local maps err against the truth during its missions,
   per terrain class and range band (`MapAudit`): free cells called obstacles, blocked cells called free.
 """
@@ -385,7 +386,8 @@ def audit_table(audits: dict[str, dict]) -> str:
 
 
 def summarise(results: list[TrialResult]) -> dict:
-    """Success count, mean collisions, path length and time (successful trials and all), failure reasons."""
+    """Success count, mean collisions, path length and time (successful trials and all), failure reasons and
+    what the collisions touched (`gsat.sim.nav.contact_object`, commonest first)."""
     n = len(results)
     ok = [r for r in results if r.success]
 
@@ -393,6 +395,7 @@ def summarise(results: list[TrialResult]) -> dict:
         return round(float(np.mean(values)), 3) if values else None
 
     reasons = Counter(r.reason for r in results)
+    hit = Counter(name for r in results for name in r.collision_with)
     return {
         "success": len(ok),
         "trials": n,
@@ -404,6 +407,7 @@ def summarise(results: list[TrialResult]) -> dict:
         "path_length_all_m": mean([r.path_length for r in results]),
         "time_all_s": mean([r.time for r in results]),
         "reasons": ",".join(f"{k}:{v}" for k, v in sorted(reasons.items())),
+        "collided_with": ",".join(f"{k}:{v}" for k, v in sorted(hit.items(), key=lambda kv: (-kv[1], kv[0]))),
     }
 
 

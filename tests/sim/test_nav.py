@@ -16,6 +16,7 @@ from gsat.sim.nav import (
     RollingCostmap,
     Trial,
     TruthPredictor,
+    contact_object,
     contact_side,
     in_collision,
     waypoint_reached,
@@ -79,6 +80,22 @@ def test_footprint_collision_against_the_truth():
     assert contact_side(model, 0.0, 0.0, 0.0, scale) == 0.0
 
 
+def test_collisions_are_named_by_what_they_touch():
+    _, model = flat_world()
+    block(model, 0.95, 1.65, -0.35, 0.35)  # columns of cells centred at x = 1.1, 1.3 and 1.5 m
+    scale = 0.8  # contact patch: 0.79 m x 0.54 m
+    classes = np.ones(model.blocked.shape, np.uint8)  # dirt
+    assert contact_object(model, classes, 0.65, 0.0, 0.0, scale) == "slope or step"  # blocked ground
+    X, _ = cell_centres(model.f.grid)
+    classes[np.abs(X - 1.1) < 0.05] = 34  # the first column is a rock, the two behind it a bush
+    classes[np.abs(X - 1.3) < 0.05] = classes[np.abs(X - 1.5) < 0.05] = 19
+    assert contact_object(model, classes, 0.65, 0.0, 0.0, scale) == "rubble"  # front edge 1.05 m: the rock only
+    assert contact_object(model, classes, 1.2, 0.0, 0.0, scale) == "high bush"  # front edge 1.6 m: more bush
+    assert contact_object(model, classes, 11.8, 5.0, 0.0, scale) == "world edge"
+    assert contact_object(model, None, 0.65, 0.0, 0.0, scale) == "obstacle"
+    assert contact_object(model, classes, -2.0, 0.0, 0.0, scale) == "none"
+
+
 def test_waypoints_count_when_reached_or_passed():
     wps = np.array([[4.0, 0.0], [8.0, 0.0]])
     p = NavParams(goal_tolerance=1.0, pass_width=1.5)
@@ -136,6 +153,7 @@ def test_blind_robot_collides_recovers_and_goes_on():
     block(model, 3.0, 3.4, -0.5, 0.2)
     res = Navigator(world, model, Blind(), NavParams(max_collisions_per_leg=6)).run(straight_trial())
     assert res.collisions >= 1 and res.recoveries >= 1
+    assert res.collision_with == ["obstacle"] * res.collisions  # a hand-made world has no class raster
     assert res.success  # ... and still reaches the goal
     first = res.collision_xy[0]
     assert 2.3 < first[0] < 2.9  # stopped with the contact patch's front at the post

@@ -124,6 +124,7 @@ class TrialResult:
     reason: str  # "goal", "timeout", "collisions", "stuck", "recovery"
     collisions: int
     collision_xy: np.ndarray  # (C, 2) [m]
+    collision_with: list  # (C,) what each collision touched (`contact_object`)
     path_length: float  # [m] driven
     time: float  # [s] mission time until the goal or the failure
     trajectory: np.ndarray  # (K, 3) [x, y, yaw] of the base, one row per control period
@@ -138,6 +139,7 @@ class TrialResult:
             "success": bool(self.success),
             "reason": self.reason,
             "collisions": int(self.collisions),
+            "collision_with": list(self.collision_with),
             "path_length_m": round(float(self.path_length), 3),
             "time_s": round(float(self.time), 2),
             "waypoints_reached": int(self.waypoints_reached),
@@ -171,6 +173,36 @@ def contact(model: PlatformModel, x: float, y: float, yaw: float, scale: float) 
 def in_collision(model: PlatformModel, x: float, y: float, yaw: float, scale: float = 0.8) -> bool:
     """True when the footprint at a pose touches the truth (see `contact`)."""
     return bool(contact(model, x, y, yaw, scale).any())
+
+
+OBSTACLE_CLASSES = (4, 5, 8, 12, 15, 17, 18, 19, 27, 34)  # RELLIS-3D ids of solid objects and bushes
+
+
+def contact_object(model: PlatformModel, classes: np.ndarray | None, x: float, y: float, yaw: float,
+                   scale: float) -> str:
+    """What a touching footprint hits: the commonest object class name, else 'slope or step' or 'world edge'.
+
+    classes: the world's (nx, ny) RELLIS-3D class raster, or None (a hand-made world: 'obstacle'). A blocked
+    bush cell is a high bush (low bushes do not block).
+    """
+    from gsat.data.ontology import class_name
+
+    g = model.f.grid
+    pts = footprint_points(model.cfg, x, y, yaw, scale)
+    hit = contact(model, x, y, yaw, scale)
+    inside = (pts[:, 0] >= g.x_min) & (pts[:, 0] < g.x_max) & (pts[:, 1] >= g.y_min) & (pts[:, 1] < g.y_max)
+    if not (hit & inside).any():
+        return "world edge" if hit.any() else "none"
+    if classes is None:
+        return "obstacle"
+    ix, iy = nearest_cell(g, pts[hit & inside])
+    cls = classes[ix, iy]
+    solid = np.isin(cls, OBSTACLE_CLASSES)
+    if not solid.any():
+        return "slope or step"
+    values, counts = np.unique(cls[solid], return_counts=True)
+    top = int(values[np.argmax(counts)])
+    return "high bush" if top == 19 else class_name(top)
 
 
 def contact_side(model: PlatformModel, x: float, y: float, yaw: float, scale: float) -> float:
@@ -389,7 +421,8 @@ class Navigator:
         t, cmd = 0.0, (0.0, 0.0)
         pose = self.sensor_pose(x, y, yaw, t)
         self.sense(pose, pose, rng_lidar, costmap, timing)
-        traj, hits = [(x, y, yaw)], []
+        traj, hits, touched = [(x, y, yaw)], [], []
+        classes = getattr(self.world, "rasters", {}).get("classes")  # (nx, ny) RELLIS-3D ids, None: hand-made
         leg, leg_collisions, leg_stuck = 0, 0, 0
         collisions = recoveries = 0
         best_d, best_t = np.inf, 0.0
@@ -422,6 +455,7 @@ class Navigator:
                 if in_collision(model, *nxt, p.footprint_scale):
                     hit = True
                     side = contact_side(model, *nxt, p.footprint_scale)
+                    touched.append(contact_object(model, classes, *nxt, p.footprint_scale))
                     break
                 x, y, yaw = nxt
             yaw = float(np.angle(np.exp(1j * yaw)))
@@ -481,7 +515,8 @@ class Navigator:
                     best_t = t
         trajectory = np.asarray(traj)
         length = float(np.linalg.norm(np.diff(trajectory[:, :2], axis=0), axis=1).sum())
-        return TrialResult(success, reason, collisions, np.asarray(hits, dtype=np.float64).reshape(-1, 2), length,
+        return TrialResult(success, reason, collisions, np.asarray(hits, dtype=np.float64).reshape(-1, 2), touched,
+                           length,
                            k * period, trajectory, leg, recoveries, k, {n: round(v, 4) for n, v in timing.items()})
 
     def _recovery_command(self, rec: _Recovery, prev: tuple[float, float], x: float, y: float, yaw: float,
