@@ -140,6 +140,22 @@ def test_evaluation_refuses_the_training_world(tmp_path):
         navigate("dem-trav", world_seed=1, models=tmp_path / "missing", progress=False)
     with pytest.raises(ValueError, match="checkpoint"):
         navigate("gsat", world_seed=3, trials=1, overrides=SMALL, trial_params=SHORT, progress=False)
+    with pytest.raises(ValueError, match="at least 1"):
+        navigate("dem-trav", world_seed=3, trials=0, progress=False)
+
+
+def test_cli_reports_bad_navigation_arguments_without_a_traceback(tmp_path, capsys):
+    from gsat.cli import main
+
+    (tmp_path / "nav_models.json").write_text(json.dumps({"world_seed_train": 5, "gsat_checkpoint": "x.pt"}))
+    assert main(["navigate", "--method", "dem-trav", "--models", str(tmp_path), "--world-seed", "5"]) == 2
+    assert "training world" in capsys.readouterr().err
+    assert main(["navigate", "--method", "dem-trav", "--trials", "-1"]) == 2
+    assert "--trials -1" in capsys.readouterr().err
+    (tmp_path / "bad.pt").write_bytes(b"garbage")
+    assert main(["navigate", "--method", "gsat", "--checkpoint", str(tmp_path / "bad.pt"), "--trials", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "bad.pt: not a readable gsat checkpoint" in err and "weights_only" not in err
 
 
 def _result(success: bool, collisions: int, length: float, t: float, reason: str) -> TrialResult:

@@ -367,10 +367,15 @@ def cmd_navigate(args) -> int:
               f"(trained on {', '.join(manifest['train_seqs'])}, validated on {', '.join(manifest['val_seqs'])})")
         if args.trials == 0:
             return 0
-    result = navigate(method="all" if args.all else args.method, checkpoint=args.checkpoint,
-                      lesta_checkpoint=args.lesta_checkpoint, world_seed=args.world_seed, trials=args.trials,
-                      json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set,
-                      audit=args.audit)
+    if args.trials < 1:
+        raise CommandError(f"--trials {args.trials}: needs at least 1 trial (0 only with --prepare: prepare and stop)")
+    try:
+        result = navigate(method="all" if args.all else args.method, checkpoint=args.checkpoint,
+                          lesta_checkpoint=args.lesta_checkpoint, world_seed=args.world_seed, trials=args.trials,
+                          json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set,
+                          audit=args.audit)
+    except ValueError as exc:  # the benchmark's own argument checks (world seed, missing checkpoints)
+        raise CommandError(str(exc)) from exc
     print(result.get("table") or json.dumps({k: v for k, v in result.items() if not isinstance(v, list)},
                                             indent=2, default=str))
     for name in result.get("methods", []):

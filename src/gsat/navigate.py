@@ -470,6 +470,8 @@ def navigate(
     `audit_table` in the results.
     """
     t_start = time.perf_counter()
+    if trials < 1:
+        raise ValueError(f"trials must be at least 1, got {trials}")
     if models is not None and not (Path(models) / MANIFEST).is_file():
         raise FileNotFoundError(f"{models}: no {MANIFEST} (written by prepare_nav_models)")
     manifest = read_manifest(models) or read_manifest(checkpoint) or read_manifest(lesta_checkpoint)

@@ -250,13 +250,14 @@ def atomic_torch_save(obj: dict, path: Path) -> None:
 
 def load_checkpoint(path: Path) -> dict:
     """A gsat checkpoint (CPU tensors; plain tensors and containers only, weights_only)."""
+    from gsat.data.torchfile import read_torch_file
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no checkpoint (train one with `gsat train --out RUN`)")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for corrupt or foreign files
-        raise DataError(f"{path}: not a readable gsat checkpoint ({exc})") from exc
+    ckpt = read_torch_file(path, "gsat checkpoint")
+    if not isinstance(ckpt, dict):
+        raise DataError(f"{path}: not a gsat checkpoint (a {type(ckpt).__name__}, not a dict)")
     missing = {"model", "hypersphere", "config", "grid", "epoch"} - set(ckpt)
     if missing:
         raise DataError(f"{path}: not a gsat checkpoint (lacks {', '.join(sorted(missing))})")

@@ -205,6 +205,9 @@ def test_train_from_cache_predict_and_checkpoint_round_trip(tmp_path):
     torch.save({"not": "lesta"}, tmp_path / "other.pt")
     with pytest.raises(DataError, match="not a LeSTA checkpoint"):
         load_lesta(tmp_path / "other.pt")
+    (tmp_path / "corrupt.pt").write_bytes(b"garbage")
+    with pytest.raises(DataError, match="corrupt.pt: not a readable LeSTA checkpoint"):
+        load_lesta(tmp_path / "corrupt.pt")
 
 
 def test_train_needs_positives():

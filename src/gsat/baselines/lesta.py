@@ -493,12 +493,10 @@ def save_lesta(
 def load_lesta(path: str | Path, device: str = "cpu") -> tuple[LestaMLP, LestaParams, dict[str, Any]]:
     """Model (eval mode), params and the rest (history, extra) of a LeSTA checkpoint."""
     from gsat.data.frame import DataError
+    from gsat.data.torchfile import read_torch_file
 
     path = Path(path)
-    try:
-        payload = torch.load(path, map_location=device, weights_only=True)
-    except (OSError, RuntimeError, EOFError) as exc:
-        raise DataError(f"{path}: cannot read LeSTA checkpoint ({exc})") from exc
+    payload = read_torch_file(path, "LeSTA checkpoint", device)
     if not isinstance(payload, dict) or payload.get("kind") != CHECKPOINT_KIND:
         raise DataError(f"{path}: not a LeSTA checkpoint (written by `gsat baseline lesta train`)")
     known = {f.name for f in dataclasses.fields(LestaParams)}

@@ -192,7 +192,7 @@ def find_sequence_dir(root: Path, seq: str) -> Path:
     root = Path(root)
     names = [seq]
     if seq.isdigit():
-        names += [seq.zfill(2), seq.zfill(5)]
+        names += [n for n in dict.fromkeys((seq.zfill(2), seq.zfill(5))) if n != seq]  # no name twice
     candidates = [root / "sequences" / n for n in names] + [root / n for n in names]
     for cand in candidates:
         if detect_layout(cand, missing_ok=True):
@@ -200,7 +200,7 @@ def find_sequence_dir(root: Path, seq: str) -> Path:
     if seq in ("", ".") and detect_layout(root, missing_ok=True):
         return root
     raise DataError(
-        f"{root}: no sequence '{seq}' (looked for {', '.join(str(c) for c in candidates[:4])}, "
+        f"{root}: no sequence '{seq}' (looked for {', '.join(str(c) for c in candidates)}, "
         f"each with one of {', '.join(d for d, _ in LAYOUTS.values())}/)"
     )
 
