@@ -51,6 +51,7 @@ from gsat.sim.config import LidarConfig, PlatformConfig
 from gsat.sim.drive import base_pose, mount
 from gsat.sim.dwa import Costmap, DWAParams, plan, point_clearance
 from gsat.sim.lidar import Raycaster, SensorModel, sensor_model, simulate_scan
+from gsat.sim.objects import BARRIER, BUILDING, BUSH, FENCE, LOG, PERSON, POLE, RUBBLE, TREE, VEHICLE
 from gsat.sim.platform import PlatformModel
 from gsat.sim.terrain import nearest_cell
 from gsat.supervision import level_points
@@ -124,7 +125,7 @@ class TrialResult:
     reason: str  # "goal", "timeout", "collisions", "stuck", "recovery"
     collisions: int
     collision_xy: np.ndarray  # (C, 2) [m]
-    collision_with: list  # (C,) what each collision touched (`contact_object`)
+    collision_with: list[str]  # (C,) what each collision touched (`contact_object`)
     path_length: float  # [m] driven
     time: float  # [s] mission time until the goal or the failure
     trajectory: np.ndarray  # (K, 3) [x, y, yaw] of the base, one row per control period
@@ -175,7 +176,7 @@ def in_collision(model: PlatformModel, x: float, y: float, yaw: float, scale: fl
     return bool(contact(model, x, y, yaw, scale).any())
 
 
-OBSTACLE_CLASSES = (4, 5, 8, 12, 15, 17, 18, 19, 27, 34)  # RELLIS-3D ids of solid objects and bushes
+OBSTACLE_CLASSES = (TREE, POLE, VEHICLE, BUILDING, LOG, PERSON, FENCE, BUSH, BARRIER, RUBBLE)  # RELLIS-3D ids
 
 
 def contact_object(model: PlatformModel, classes: np.ndarray | None, x: float, y: float, yaw: float,
@@ -183,7 +184,7 @@ def contact_object(model: PlatformModel, classes: np.ndarray | None, x: float, y
     """What a touching footprint hits: the commonest object class name, else 'slope or step' or 'world edge'.
 
     classes: the world's (nx, ny) RELLIS-3D class raster, or None (a hand-made world: 'obstacle'). A blocked
-    bush cell is a high bush (low bushes do not block).
+    bush cell is called a high bush (a platform that enters low bushes is only stopped by high ones).
     """
     from gsat.data.ontology import class_name
 
@@ -202,7 +203,7 @@ def contact_object(model: PlatformModel, classes: np.ndarray | None, x: float, y
         return "slope or step"
     values, counts = np.unique(cls[solid], return_counts=True)
     top = int(values[np.argmax(counts)])
-    return "high bush" if top == 19 else class_name(top)
+    return "high bush" if top == BUSH else class_name(top)
 
 
 def contact_side(model: PlatformModel, x: float, y: float, yaw: float, scale: float) -> float:
@@ -516,8 +517,8 @@ class Navigator:
         trajectory = np.asarray(traj)
         length = float(np.linalg.norm(np.diff(trajectory[:, :2], axis=0), axis=1).sum())
         return TrialResult(success, reason, collisions, np.asarray(hits, dtype=np.float64).reshape(-1, 2), touched,
-                           length,
-                           k * period, trajectory, leg, recoveries, k, {n: round(v, 4) for n, v in timing.items()})
+                           length, k * period, trajectory, leg, recoveries, k,
+                           {n: round(v, 4) for n, v in timing.items()})
 
     def _recovery_command(self, rec: _Recovery, prev: tuple[float, float], x: float, y: float, yaw: float,
                           t: float) -> tuple[tuple[float, float], bool]:
