@@ -17,6 +17,11 @@ _SPREAD = np.array([[1, 0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 1, 0, 0], [0, 0, 1, 0, 0
 _SPREAD_GROUND = np.concatenate([_SPREAD, np.float32([[0], [0], [1]])], axis=1)
 
 
+def n_point_features(ground_radius: float) -> int:
+    """Point features per point: 7 (eq. 4), or 8 when ground_radius > 0 adds the height above the local ground."""
+    return N_FEATURES + (ground_radius > 0)
+
+
 class GridAlignmentError(ValueError):
     """A window whose cells would not coincide with its grid's (see `Grid.crop`)."""
 

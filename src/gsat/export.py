@@ -70,7 +70,7 @@ import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
-from gsat.bev import N_FEATURES, Grid, Pillars
+from gsat.bev import Grid, Pillars, n_point_features
 from gsat.model.backbone import folded_bn, sample_aligned, upsample_aligned
 from gsat.model.net import DenseMaps, GSATInference, GSATNet, pillar_stats, pillar_stats_from_offsets
 from gsat.model.pillar_encoder import exporting, linear_cell_index
@@ -393,7 +393,7 @@ def predictor_metadata(predictor, source: str = "") -> dict[str, str]:
         "empty_unknown": bool(predictor.empty_unknown),
         "gsat_version": __version__,
         "source": str(source),
-        "inputs": f"features (P,M,{N_FEATURES + (predictor.ground_radius > 0)}) float32; "
+        "inputs": f"features (P,M,{n_point_features(predictor.ground_radius)}) float32; "
                   "coords (P,2) int64 [ix,iy]; counts (P,) int64",
         "outputs": "tau (nx,ny); distance (nx,ny); latent (nx,ny,L); NaN on empty cells",
     }

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from gsat.bev import n_point_features
 from gsat.model.backbone import Backbone, Neck, folded_bn, upsample_aligned
 from gsat.model.head import TraversabilityHead
 from gsat.model.pillar_encoder import PillarEncoder, PillarSkip, linear_cell_index, scatter_to_canvas
@@ -309,7 +310,7 @@ def build_model(cfg, nx: int, ny: int) -> GSATNet:
     return GSATNet(
         nx,
         ny,
-        in_features=7 + (cfg.ground_radius > 0),
+        in_features=n_point_features(cfg.ground_radius),
         pillar_channels=cfg.pillar_channels,
         backbone_channels=cfg.backbone_channels,
         feature_dim=cfg.feature_dim,
