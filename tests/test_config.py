@@ -84,6 +84,9 @@ def test_shipped_legged_config_changes_only_its_four_settings():
     assert Config().loss.split_scale == 1.0  # eq. 9 splits at the radius
     with pytest.raises(ConfigError, match="loss.split_scale"):
         apply_overrides(Config(), ["loss.split_scale=0"])
+    assert (Config().model.backbone_convs, Config().model.backbone_dilation) == (3, 1)  # the authors' backbone
+    with pytest.raises(ConfigError, match="model.backbone_dilation"):
+        apply_overrides(Config(), ["model.backbone_dilation=0"])
 
 
 def test_a_stored_config_without_a_key_whose_default_changed_gets_the_former_default():

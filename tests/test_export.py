@@ -73,11 +73,12 @@ def _assert_maps_close(a, b, atol: float) -> None:
             np.testing.assert_allclose(x, y, atol=atol, rtol=0, equal_nan=True, err_msg=name)
 
 
-@pytest.mark.parametrize(("nx", "ny", "cell_skip"),
-                         [(24, 20, "none"), (23, 17, "none"), (23, 17, "pillar"), (24, 20, "stats")])
-def test_fused_network_matches_gsatnet_dense_maps(nx, ny, cell_skip):
+@pytest.mark.parametrize(("nx", "ny", "cell_skip", "dilation"),
+                         [(24, 20, "none", 1), (23, 17, "none", 1), (23, 17, "pillar", 1), (24, 20, "stats", 1),
+                          (23, 17, "pillar", 2)])
+def test_fused_network_matches_gsatnet_dense_maps(nx, ny, cell_skip, dilation):
     torch.manual_seed(1)
-    net = GSATNet(nx, ny, cell_skip=cell_skip).eval()
+    net = GSATNet(nx, ny, cell_skip=cell_skip, backbone_dilation=dilation).eval()
     _randomize_bn(net)
     before = {k: v.clone() for k, v in net.state_dict().items()}
     fused = fuse_for_inference(net)

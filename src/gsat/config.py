@@ -60,6 +60,10 @@ class ModelConfig:
 
     pillar_channels: int = 16
     backbone_channels: int = 16
+    # 3x3 convs after the stride-2 one and their dilation: receptive field 3 + 4 * dilation * convs cells
+    # (authors: 3 convs, dilation 1: 15 cells, 2.25 m at 0.15 m)
+    backbone_convs: int = 3
+    backbone_dilation: int = 1
     feature_dim: int = 32  # q in R^32
     encoder_hidden: int = 16
     latent_dim: int = 8  # z in R^8
@@ -262,6 +266,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("pillars.max_points: must be at least 1")
     if cfg.loss.split_scale <= 0:
         raise ConfigError("loss.split_scale: must be positive (1: the paper's split at the radius)")
+    if cfg.model.backbone_convs < 0 or cfg.model.backbone_dilation < 1:
+        raise ConfigError("model.backbone_convs must be >= 0 and model.backbone_dilation >= 1")
     if cfg.model.ground_radius < 0:
         raise ConfigError("model.ground_radius: must be >= 0 [m] (0: the paper's 7 point features)")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 0:

@@ -1,4 +1,4 @@
-"""2D backbone (one stride-2 conv, three convs) and neck (1x1 conv, bilinear x2 back to the grid)."""
+"""2D backbone (one stride-2 conv, three convs by default) and neck (1x1 conv, bilinear x2 back to the grid)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ from torch import nn
 from gsat.model.pillar_encoder import exporting
 
 
-def conv_bn_relu(c_in: int, c_out: int, kernel: int = 3, stride: int = 1) -> nn.Sequential:
+def conv_bn_relu(c_in: int, c_out: int, kernel: int = 3, stride: int = 1, dilation: int = 1) -> nn.Sequential:
     """Conv (no bias) + BN + ReLU with 'same' padding."""
     return nn.Sequential(
-        nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=kernel // 2, bias=False),
+        nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=dilation * (kernel // 2), dilation=dilation, bias=False),
         nn.BatchNorm2d(c_out),
         nn.ReLU(inplace=True),
     )
@@ -69,12 +69,18 @@ def folded_bn(weight: torch.Tensor, bias: torch.Tensor | None, bn: nn.BatchNorm1
 
 
 class Backbone(nn.Module):
-    """Stride-2 3x3 conv C -> C then `n_convs` 3x3 convs C -> C, each with BN + ReLU."""
+    """Stride-2 3x3 conv C -> C then `n_convs` 3x3 convs C -> C (dilated by `dilation`), each with BN + ReLU.
 
-    def __init__(self, in_channels: int = 16, channels: int = 16, n_convs: int = 3):
+    Receptive field of a stride-2 output cell: 3 + 4 * dilation * n_convs grid cells (15 by default, 2.25 m
+    at 0.15 m).
+    """
+
+    def __init__(self, in_channels: int = 16, channels: int = 16, n_convs: int = 3, dilation: int = 1):
         super().__init__()
+        if n_convs < 0 or dilation < 1:
+            raise ValueError(f"backbone: n_convs must be >= 0 and dilation >= 1, got {n_convs}, {dilation}")
         layers = [conv_bn_relu(in_channels, channels, stride=2)]
-        layers += [conv_bn_relu(channels, channels) for _ in range(n_convs)]
+        layers += [conv_bn_relu(channels, channels, dilation=dilation) for _ in range(n_convs)]
         self.layers = nn.Sequential(*layers)
 
     def forward(self, canvas: torch.Tensor) -> torch.Tensor:

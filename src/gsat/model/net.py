@@ -87,6 +87,8 @@ class GSATNet(nn.Module):
         dropout: float = 0.2,
         latent_activation: bool = True,
         cell_skip: str = "none",
+        backbone_convs: int = 3,
+        backbone_dilation: int = 1,
     ):
         super().__init__()
         if cell_skip not in CELL_SKIPS:
@@ -95,7 +97,7 @@ class GSATNet(nn.Module):
         self.nx, self.ny = int(nx), int(ny)
         self.latent_dim = latent_dim
         self.pillar_encoder = PillarEncoder(in_features, pillar_channels)
-        self.backbone = Backbone(pillar_channels, backbone_channels)
+        self.backbone = Backbone(pillar_channels, backbone_channels, backbone_convs, backbone_dilation)
         self.neck = Neck(backbone_channels, feature_dim)
         skip_in = {"pillar": pillar_channels, "stats": N_PILLAR_STATS}.get(cell_skip)
         self.skip = None if skip_in is None else PillarSkip(skip_in, feature_dim)  # Linear, BN over pillars, ReLU
@@ -220,7 +222,7 @@ class GSATNet(nn.Module):
         for block in self.backbone.layers:
             conv = block[0]
             w, b = folded_bn(conv.weight, None, block[1])
-            x = torch.relu_(F.conv2d(x, w, b, conv.stride, conv.padding))  # (B, C, h, w)
+            x = torch.relu_(F.conv2d(x, w, b, conv.stride, conv.padding, conv.dilation))  # (B, C, h, w)
         bsz, c, h, w_ = x.shape
         rows = x.permute(0, 2, 3, 1).reshape(bsz * h * w_, c)  # (B*h*w, C), a view when channels_last
         w, b = folded_bn(self.neck.proj[0].weight, None, self.neck.proj[1])  # (D, C, 1, 1), (D,)
@@ -320,4 +322,6 @@ def build_model(cfg, nx: int, ny: int) -> GSATNet:
         dropout=cfg.dropout,
         latent_activation=cfg.latent_activation,
         cell_skip=cfg.cell_skip,
+        backbone_convs=cfg.backbone_convs,
+        backbone_dilation=cfg.backbone_dilation,
     )
