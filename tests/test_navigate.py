@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -27,7 +28,7 @@ from gsat.sim.terrain import nearest_cell
 
 SMALL = ["world.size=40"]
 SHORT = TrialParams(approach_min=4.0, approach_max=5.0, min_obstacles=1, margin=5.0, min_patch_area=10.0,
-                    end_clearance=1.0)
+                    end_clearance=1.0, route="planned")  # a 40 m world has no straight crossing this short
 
 
 @pytest.fixture(scope="module")
@@ -36,9 +37,11 @@ def world60():
     return world, husky_model(world)
 
 
-def test_trials_cross_low_bushes_near_rigid_obstacles_and_repeat(world60):
+@pytest.mark.parametrize("route", ["straight", "planned"])
+def test_trials_cross_low_bushes_near_rigid_obstacles_and_repeat(world60, route):
     world, model = world60
-    tp = TrialParams(approach_min=5.0, approach_max=7.0, margin=6.0)
+    tp = TrialParams(approach_min=5.0, approach_max=7.0, margin=6.0, route=route,
+                     min_obstacles=1 if route == "straight" else 3)  # short legs in a small world
     trials = make_trials(world, model, 3, seed=0, params=tp)
     again = make_trials(world, model, 3, seed=0, params=tp)
     other = make_trials(world, model, 3, seed=1, params=tp)
@@ -52,11 +55,47 @@ def test_trials_cross_low_bushes_near_rigid_obstacles_and_repeat(world60):
         ix, iy = nearest_cell(world.grid, t.waypoints)
         assert low[ix, iy].any()  # a local goal inside a low-bush patch: the route must cross it
         assert min(np.hypot(*(t.waypoints - c).T).min() for c in patches) < 0.5  # the patch's centre
-        assert rigid_obstacles_near(world, model, t.route, tp.obstacle_radius) >= tp.min_obstacles
-        gaps = np.linalg.norm(np.diff(np.vstack([t.start[None, :2], t.waypoints]), axis=0), axis=1)
-        assert gaps.max() <= tp.waypoint_spacing + 0.5
-        assert not model.blocked[nearest_cell(world.grid, t.route)].any()  # the route is drivable in truth
+        assert t.info["route"] == route
+        if route == "planned":
+            assert rigid_obstacles_near(world, model, t.route, tp.obstacle_radius) >= tp.min_obstacles
+            gaps = np.linalg.norm(np.diff(np.vstack([t.start[None, :2], t.waypoints]), axis=0), axis=1)
+            assert gaps.max() <= tp.waypoint_spacing + 0.5
+            assert not model.blocked[nearest_cell(world.grid, t.route)].any()  # the route is drivable in truth
+        else:  # two local goals, the patch centre and the goal, on straight legs that run into obstacles
+            assert len(t.waypoints) == 2 and t.route.shape == (3, 2)
+            np.testing.assert_allclose(t.route[0], t.start[:2])
+            legs = np.concatenate([np.linspace(a, b, 200) for a, b in zip(t.route[:-1], t.route[1:], strict=True)])
+            assert rigid_obstacles_near(world, model, legs, tp.cross_radius) >= tp.min_crossed
+            assert t.info["rigid_obstacles_crossed"] >= tp.min_crossed
+            assert t.info["planned_length_m"] >= t.info["route_length_m"]  # the way around is longer
     assert len({t.seed for t in trials}) == 3
+
+
+def test_trial_params_refuse_an_unknown_route():
+    with pytest.raises(ValueError, match="route"):
+        TrialParams(route="global")
+
+
+def test_accept_redraws_refused_trials_and_truth_feasible_trials_succeed_for_the_truth(world60):
+    from gsat.navigate import make_method, truth_feasible
+    from gsat.sim.nav import Navigator
+
+    world, model = world60
+    tp = TrialParams(approach_min=5.0, approach_max=7.0, margin=6.0)
+    plain = make_trials(world, model, 1, seed=0, params=tp)[0]
+    seen = []
+
+    def refuse_first(trial):
+        seen.append(trial.start.copy())
+        return len(seen) > 1
+
+    redrawn = make_trials(world, model, 1, seed=0, params=tp, accept=refuse_first)[0]
+    np.testing.assert_array_equal(seen[0], plain.start)  # the first draw was offered, refused, replaced
+    assert not np.array_equal(redrawn.start, plain.start) and redrawn.seed == plain.seed
+    checked = make_trials(world, model, 1, seed=0, params=tp, accept=truth_feasible(world, model))[0]
+    assert checked.info["truth_checked"]
+    res = Navigator(world, model, make_method("truth", model=model)).run(checked)
+    assert res.success and res.collisions == 0  # the same mission again: deterministic
 
 
 def test_short_truth_mission_in_a_small_world_succeeds_and_reports(tmp_path):
@@ -92,7 +131,7 @@ def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world
 
     trial = make_trials(world, model, 1, seed=0, params=TrialParams(approach_min=5.0, approach_max=7.0, margin=6.0))[0]
     pose = np.eye(4)
-    pose[:2, 3] = trial.waypoints[len(trial.waypoints) // 2]  # in the low-bush patch, rigid obstacles around
+    pose[:2, 3] = trial.info["patch_centre"]  # in the low-bush patch, rigid obstacles around
     pose[2, 3] = 0.75
     yy, xx = np.meshgrid(np.arange(-3.9, 4.0, 0.05), np.arange(-3.9, 4.0, 0.05), indexing="ij")
     points = np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1)  # one point in every local cell
@@ -119,8 +158,8 @@ def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world
 
 
 def test_short_dem_trav_mission_runs_and_is_deterministic():
-    kwargs = dict(world_seed=3, trials=1, overrides=SMALL, trial_params=SHORT, progress=False,
-                  params=NavParams(time_limit=6.0))
+    kwargs = dict(world_seed=3, trials=1, overrides=SMALL, progress=False, params=NavParams(time_limit=6.0),
+                  trial_params=dataclasses.replace(SHORT, truth_check=False))  # no 6 s truth mission completes
     a = navigate("dem-trav", **kwargs, audit=True)
     b = navigate("dem-trav", **kwargs)
     assert "dem-trav_map_audit" in a and "| slope | 0-2.5m |" in a["audit_table"] and "audit_table" not in b
@@ -156,6 +195,9 @@ def test_cli_reports_bad_navigation_arguments_without_a_traceback(tmp_path, caps
     assert main(["navigate", "--method", "gsat", "--checkpoint", str(tmp_path / "bad.pt"), "--trials", "1"]) == 2
     err = capsys.readouterr().err
     assert "bad.pt: not a readable gsat checkpoint" in err and "weights_only" not in err
+    with pytest.raises(SystemExit) as exc:  # argparse: the two protocols only
+        main(["navigate", "--method", "blind", "--route", "global"])
+    assert exc.value.code == 2 and "straight" in capsys.readouterr().err
 
 
 def _result(success: bool, collisions: int, length: float, t: float, reason: str) -> TrialResult:

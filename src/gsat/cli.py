@@ -352,7 +352,7 @@ def cmd_bench(args) -> int:
 
 def cmd_navigate(args) -> int:
     """Closed-loop DWA navigation benchmark in the simulator (paper Table III); --prepare trains the models first."""
-    from gsat.navigate import navigate, prepare_nav_models
+    from gsat.navigate import TrialParams, navigate, prepare_nav_models
 
     if args.prepare:
         if not args.models:
@@ -373,7 +373,7 @@ def cmd_navigate(args) -> int:
         result = navigate(method="all" if args.all else args.method, checkpoint=args.checkpoint,
                           lesta_checkpoint=args.lesta_checkpoint, world_seed=args.world_seed, trials=args.trials,
                           json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set,
-                          audit=args.audit)
+                          audit=args.audit, trial_params=TrialParams(route=args.route))
     except ValueError as exc:  # the benchmark's own argument checks (world seed, missing checkpoints)
         raise CommandError(str(exc)) from exc
     print(result.get("table") or json.dumps({k: v for k, v in result.items() if not isinstance(v, list)},
@@ -605,9 +605,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("navigate", help="closed-loop DWA navigation benchmark (paper Table III)",
                        epilog="example: gsat navigate --all --models nav/ --prepare --world-seed 1 --trials 10 "
                               "--png nav.png")
-    p.add_argument("--method", choices=["gsat", "dem-trav", "lesta", "truth"], default="gsat",
+    p.add_argument("--method", choices=["gsat", "dem-trav", "lesta", "truth", "blind"], default="gsat",
                    help="truth: the platform's ground-truth costmap, an oracle that shows what the planner and the "
-                        "platform achieve with perfect maps")
+                        "platform achieve with perfect maps; blind: every observed cell free, what following the "
+                        "local goals without a map achieves")
+    p.add_argument("--route", choices=["straight", "planned"], default="straight",
+                   help="local goals: straight legs through the low-bush patch that run into rigid obstacles "
+                        "(default); planned: the truth's shortest path cut into goals 3 m apart (it leaks the truth)")
     p.add_argument("--all", action="store_true", help="the three methods on the same trials")
     p.add_argument("--checkpoint", help="GSAT checkpoint (default: from --models)")
     p.add_argument("--lesta-checkpoint", help="LeSTA checkpoint (default: from --models)")

@@ -17,12 +17,18 @@ Protocol
   the last epoch's (`best.pt` is selected by F1 against semantic labels, which call every bush anomalous).
 - Trials (`make_trials`): trial i of (seed, world seed) picks a low-bush patch (in a seeded order), a
   direction, and a start and goal 8-12 m on either side of the patch's deepest point, in the open (2 m
-  from anything the Husky cannot enter: the robot starts without costmap history); the route is the
-  truth's shortest path start -> patch centre -> goal for the Husky (clearance >= its radius from every
-  blocked cell), cut into local goals about 3 m apart with the patch centre among them, so that a method
-  that treats low bushes as obstacles has to detour or fails; routes with fewer than `min_obstacles`
-  rigid obstacles (trees, rocks, high bushes, ...) within `obstacle_radius` are rejected. Each trial has
-  its own noise seed; the same (seed, world seed, index) always gives the same trial.
+  from anything the Husky cannot enter: the robot starts without costmap history). The local goals are
+  the patch centre and the goal (`TrialParams.route = "straight"`), so that a method that treats low
+  bushes as obstacles has to detour or fails, and the straight legs must run into at least `min_crossed`
+  rigid obstacles (trees, rocks, logs, high bushes, ...): no global map, the local map has to find the
+  way around. The truth's shortest path start -> centre -> goal (clearance >= the Husky's radius) must
+  exist and be at most `max_detour` times the straight distance, and `min_obstacles` rigid obstacles must
+  lie within `obstacle_radius` of the legs. With `truth_check` (the default) `navigate` keeps only trials
+  that the ground-truth costmap completes without a collision (`truth_feasible`), so that what fails is
+  the map, not DWA. `route = "planned"` lays the local goals 3 m apart along the truth's shortest path
+  instead (the protocol before 2026-12-14): that leaks the truth, and the `blind` method (every observed
+  cell free) then succeeds in 9 of 10 trials on world 1. Each trial has its own noise seed; the same
+  (seed, world seed, index) always gives the same trial.
 - Missions (`gsat.sim.nav`): 10 Hz scan -> the method's 8 m x 8 m local map at 0.15 m -> rolling
   costmap (threshold 0.5, unknown free) -> DWA towards the next local goal -> platform model; collisions
   against the truth, recovery, failure when recovery fails (see gsat.sim.nav).
@@ -54,6 +60,7 @@ from gsat.bev import Grid
 from gsat.sim.config import husky_defaults, sim_config
 from gsat.sim.lidar import Raycaster, sensor_model
 from gsat.sim.nav import (
+    BlindPredictor,
     Navigator,
     NavParams,
     Trial,
@@ -75,11 +82,13 @@ NAV_OVERRIDES = ("objects.low_bush_patches=12", "objects.low_bushes_per_patch=45
 TRAIN_WORLD_SEED = 100
 EVAL_WORLD_SEED = 1
 METHODS = ("dem-trav", "lesta", "gsat")  # Table III order
-LABELS = {"dem-trav": "DEM-Trav", "lesta": "LeSTA", "gsat": "GSAT (ours)", "truth": "Ground truth"}
+LABELS = {"dem-trav": "DEM-Trav", "lesta": "LeSTA", "gsat": "GSAT (ours)", "truth": "Ground truth",
+          "blind": "Blind (all free)"}
 MANIFEST = "nav_models.json"
 # The operator of the training drives: most goals off the trail (low bushes, rough ground) and little
 # preference for trails, so that the Husky crosses uneven road, slopes and low bushes (paper Sec. VI-B).
 RECORD_OVERRIDES = {"drive.excursion_share": 0.8, "platform.off_trail_cost": 0.3}
+ROUTES = ("straight", "planned")  # how a trial's local goals are laid (TrialParams.route)
 PAPER = {"dem-trav": (4, 6.6), "lesta": (6, 4.6), "gsat": (10, 0.2)}  # Table III: successes / 10, collisions
 
 
@@ -89,7 +98,14 @@ class TrialParams:
 
     approach_min: float = 8.0  # [m] start / goal distance from the bush patch's centre
     approach_max: float = 12.0
-    waypoint_spacing: float = 3.0  # [m] between local goals
+    # local goals: "straight": the patch centre and the goal only, the legs straight lines that cross rigid
+    # obstacles (no global map: the local map has to find the way around); "planned": the truth's
+    # shortest path cut into goals `waypoint_spacing` apart (it leaks the truth: a robot that sees nothing
+    # succeeds nearly as often as one with perfect maps)
+    route: str = "straight"
+    min_crossed: int = 1  # straight: rigid obstacle instances the legs run into (within cross_radius), at least
+    cross_radius: float = 0.4  # [m] straight: the Husky's half-width (0.34 m) and a margin
+    waypoint_spacing: float = 3.0  # [m] planned: between local goals
     min_patch_area: float = 15.0  # [m^2] low-bush patches smaller than this are not used
     obstacle_radius: float = 2.5  # [m] rigid obstacles this close to the route count as "near"
     min_obstacles: int = 3  # rigid obstacle instances near the route, at least
@@ -98,6 +114,14 @@ class TrialParams:
     end_clearance: float = 2.0  # [m] starts and goals this far from blocked cells (no costmap history at the start)
     plan_resolution: float = 0.4  # [m] route planning grid
     tries: int = 60  # directions tried per patch
+    # keep only trials that the ground-truth costmap completes without a collision (`navigate`): with
+    # straight legs and no global map, DWA alone fails some routes even with perfect maps, and a map
+    # benchmark should not count those against the maps
+    truth_check: bool = True
+
+    def __post_init__(self):
+        if self.route not in ROUTES:
+            raise ValueError(f"trial route must be one of {', '.join(ROUTES)}, got {self.route!r}")
 
 
 # ----------------------------------------------------------------------------- worlds and platform
@@ -182,8 +206,12 @@ def trial_seed(seed: int, world_seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(world_seed), int(index), 9]).generate_state(1)[0])
 
 
-def make_trials(world, model: PlatformModel, n: int, seed: int = 0, params: TrialParams | None = None) -> list[Trial]:
-    """`n` trials in a world: routes that cross a low-bush patch and pass rigid obstacles (see the module doc)."""
+def make_trials(world, model: PlatformModel, n: int, seed: int = 0, params: TrialParams | None = None,
+                accept=None) -> list[Trial]:
+    """`n` trials in a world: routes that cross a low-bush patch and pass rigid obstacles (see the module doc).
+
+    accept: an optional test `accept(trial) -> bool` (e.g. `truth_feasible`); a trial it refuses is drawn again.
+    """
     tp = params or TrialParams()
     patches = bush_patches(world, model, tp.min_patch_area)
     if not patches:
@@ -199,19 +227,19 @@ def make_trials(world, model: PlatformModel, n: int, seed: int = 0, params: Tria
         trial = None
         for attempt in range(len(patches)):
             patch = patches[order[(i + attempt) % len(patches)]]
-            trial = _draw_trial(world, model, planner, patch, low, factor, rng, tp, i)
+            trial = _draw_trial(world, model, planner, patch, low, factor, rng, tp, i,
+                                trial_seed(seed, world.seed, i), accept)
             if trial is not None:
                 break
         if trial is None:
             raise ValueError(f"world seed {world.seed}: could not draw trial {i} (no patch gives a valid route)")
-        trial.seed = trial_seed(seed, world.seed, i)
         trials.append(trial)
     return trials
 
 
 def _draw_trial(world, model, planner: Planner, patch: dict, low: np.ndarray, factor: int,
-                rng: np.random.Generator, tp: TrialParams, index: int) -> Trial | None:
-    """One trial through `patch`, or None when no direction gives a valid route."""
+                rng: np.random.Generator, tp: TrialParams, index: int, noise_seed: int, accept=None) -> Trial | None:
+    """One trial through `patch`, or None when no direction gives a valid route (that `accept` takes)."""
     g = world.grid
     c = patch["centre"]
     lo = np.array([g.x_min, g.y_min]) + tp.margin
@@ -235,22 +263,48 @@ def _draw_trial(world, model, planner: Planner, patch: dict, low: np.ndarray, fa
             continue
         first = np.vstack([start, first])
         second = np.vstack([first[-1], second, goal])
-        route = np.vstack([first, second[1:]])
-        length = float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum())
+        planned = np.vstack([first, second[1:]])
+        length = float(np.linalg.norm(np.diff(planned, axis=0), axis=1).sum())
         if length > tp.max_detour * float(np.hypot(*(c - start)) + np.hypot(*(goal - c))):
-            continue
-        near = rigid_obstacles_near(world, model, route, tp.obstacle_radius)
+            continue  # the way around the obstacles must exist and stay short
+        if tp.route == "straight":
+            route = np.stack([start, c, goal])
+            line = np.vstack([start[None], _subdivide(route, 0.5 * g.resolution)])  # (n, 2) dense legs
+            crossed = rigid_obstacles_near(world, model, line, tp.cross_radius)
+            if crossed < tp.min_crossed:
+                continue  # a robot that drives straight must run into something
+            waypoints = route[1:]  # the patch centre, the goal
+        else:
+            route, crossed = planned, 0
+            waypoints = np.vstack([_subdivide(first, tp.waypoint_spacing), _subdivide(second, tp.waypoint_spacing)])
+        near = rigid_obstacles_near(world, model, route if tp.route == "planned" else line, tp.obstacle_radius)
         if near < tp.min_obstacles:
             continue
-        waypoints = np.vstack([_subdivide(first, tp.waypoint_spacing), _subdivide(second, tp.waypoint_spacing)])
         d0 = waypoints[0] - start
         yaw = float(np.arctan2(d0[1], d0[0]))
         if in_collision(model, start[0], start[1], yaw):
             continue
         info = {"patch_centre": [round(float(v), 2) for v in c], "patch_area_m2": round(patch["area"], 1),
-                "rigid_obstacles_near": near, "route_length_m": round(length, 2)}
-        return Trial(index, np.array([start[0], start[1], yaw]), waypoints, 0, route, info)
+                "route": tp.route, "rigid_obstacles_near": near, "rigid_obstacles_crossed": crossed,
+                "route_length_m": round(float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum()), 2),
+                "planned_length_m": round(length, 2)}
+        trial = Trial(index, np.array([start[0], start[1], yaw]), waypoints, noise_seed, route, info)
+        if accept is None or accept(trial):
+            return trial
     return None
+
+
+def truth_feasible(world, model: PlatformModel, params: NavParams | None = None, caster: Raycaster | None = None,
+                   sensor=None):
+    """`accept(trial)` for `make_trials`: the ground-truth costmap completes the trial without a collision."""
+    nav = Navigator(world, model, TruthPredictor(model, map_grid()), params, caster, sensor)
+
+    def accept(trial: Trial) -> bool:
+        res = nav.run(trial)
+        trial.info["truth_checked"] = True
+        return bool(res.success and res.collisions == 0)
+
+    return accept
 
 
 # ----------------------------------------------------------------------------- methods and runs
@@ -264,7 +318,7 @@ def map_grid() -> Grid:
 
 def make_method(name: str, checkpoint: str | Path | None = None, lesta_checkpoint: str | Path | None = None,
                 model: PlatformModel | None = None, device: str = "cpu"):
-    """The mapping method `name` on the benchmark grid: gsat, dem-trav, lesta or truth (oracle)."""
+    """The mapping method `name` on the benchmark grid: gsat, dem-trav, lesta, truth (oracle) or blind (all free)."""
     grid = map_grid()
     if name == "dem-trav":
         from gsat.baselines.dem_trav import dem_trav_preset
@@ -288,7 +342,9 @@ def make_method(name: str, checkpoint: str | Path | None = None, lesta_checkpoin
         if model is None:
             raise ValueError("method truth needs the platform model")
         return TruthPredictor(model, grid)
-    raise ValueError(f"unknown method {name!r} (known: gsat, dem-trav, lesta, truth, all)")
+    if name == "blind":
+        return BlindPredictor(grid)
+    raise ValueError(f"unknown method {name!r} (known: gsat, dem-trav, lesta, truth, blind, all)")
 
 
 @contextlib.contextmanager
@@ -488,9 +544,12 @@ def navigate(
     model = husky_model(world)
     if "truth" in names:
         methods["truth"] = make_method("truth", model=model)
-    trial_list = make_trials(world, model, trials, seed, trial_params)
     caster = Raycaster(world.mesh)
     sensor = sensor_model(params.lidar, params.columns)
+    tp = trial_params or TrialParams()
+    with torch_threads(1):
+        accept = truth_feasible(world, model, params, caster, sensor) if tp.truth_check else None
+        trial_list = make_trials(world, model, trials, seed, tp, accept)
     results: dict[str, list[TrialResult]] = {}
     per_trial = []
     audits: dict[str, MapAudit] = {}

@@ -11,6 +11,7 @@ from gsat.bev import Grid
 from gsat.mapping import LocalMap, elevation_layer
 from gsat.sim.config import husky_defaults, sim_config
 from gsat.sim.nav import (
+    BlindPredictor,
     Navigator,
     NavParams,
     RollingCostmap,
@@ -53,13 +54,18 @@ def block(model: PlatformModel, x0: float, x1: float, y0: float, y1: float) -> N
     model.static_eta[inside] = 0.0
 
 
-class Blind:
-    """A method that calls every observed cell traversable (it misses the hand-made obstacles)."""
+def Blind() -> BlindPredictor:
+    """The reference method that calls every observed cell traversable (it misses the hand-made obstacles)."""
+    return BlindPredictor(LOCAL)
 
-    def predict(self, points: np.ndarray) -> LocalMap:
-        elevation, observed = elevation_layer(points, LOCAL)
-        trav = np.where(observed, 1.0, np.nan).astype(np.float32)
-        return LocalMap(LOCAL, trav, 1.0 - trav, trav, elevation, observed)
+
+def test_blind_map_is_free_on_the_observed_cells_and_unknown_elsewhere():
+    pts = np.array([[0.1, 0.1, 0.0], [2.0, -1.0, 0.4], [2.01, -1.01, 0.9]])
+    m = Blind().predict(pts)
+    _, observed = elevation_layer(pts, LOCAL)
+    assert observed.sum() == 2
+    np.testing.assert_array_equal(m.traversability[observed], 1.0)
+    assert np.isnan(m.traversability[~observed]).all()
 
 
 def straight_trial(length: float = 8.0) -> Trial:

@@ -259,6 +259,24 @@ class TruthPredictor:
         return LocalMap(self.grid, trav, 1.0 - trav, trav.copy(), elevation, observed)
 
 
+class BlindPredictor:
+    """Reference method: every observed cell traversable, i.e. a robot that follows its local goals and sees nothing.
+
+    What a benchmark's routes give away: a method should do better than this.
+    """
+
+    name = "blind"
+
+    def __init__(self, grid: Grid):
+        self.grid = grid
+
+    def predict(self, points: np.ndarray) -> LocalMap:
+        """Local map of a levelled scan (N, >=3): 1 on the observed cells, NaN elsewhere."""
+        elevation, observed = elevation_layer(points, self.grid)
+        trav = np.where(observed, 1.0, np.nan).astype(np.float32)
+        return LocalMap(self.grid, trav, 1.0 - trav, trav.copy(), elevation, observed)
+
+
 # ----------------------------------------------------------------------------- rolling costmap
 
 
