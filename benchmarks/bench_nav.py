@@ -79,7 +79,9 @@ def main() -> None:
     world = nav_world(args.world_seed)
     model = husky_model(world)
     caster = Raycaster(world.mesh)
-    trial = make_trials(world, model, 1, 0, TrialParams(approach_min=16.0, approach_max=20.0, max_detour=2.0))[0]
+    # a long mission along the planned route (the speed figure's mission; the benchmark's trials are straight)
+    tp = TrialParams(approach_min=16.0, approach_max=20.0, max_detour=2.0, route="planned")
+    trial = make_trials(world, model, 1, 0, tp)[0]
     setup = time.perf_counter() - t0
     result: dict = {
         "benchmark": "nav",
