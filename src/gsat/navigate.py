@@ -239,7 +239,7 @@ def make_trials(world, model: PlatformModel, n: int, seed: int = 0, params: Tria
 
 def _draw_trial(world, model, planner: Planner, patch: dict, low: np.ndarray, factor: int,
                 rng: np.random.Generator, tp: TrialParams, index: int, noise_seed: int, accept=None) -> Trial | None:
-    """One trial through `patch`, or None when no direction gives a valid route (that `accept` takes)."""
+    """One trial through `patch`, or None when no direction gives a valid route that `accept` (if given) takes."""
     g = world.grid
     c = patch["centre"]
     lo = np.array([g.x_min, g.y_min]) + tp.margin
@@ -275,9 +275,10 @@ def _draw_trial(world, model, planner: Planner, patch: dict, low: np.ndarray, fa
                 continue  # a robot that drives straight must run into something
             waypoints = route[1:]  # the patch centre, the goal
         else:
-            route, crossed = planned, 0
+            route = line = planned
+            crossed = 0
             waypoints = np.vstack([_subdivide(first, tp.waypoint_spacing), _subdivide(second, tp.waypoint_spacing)])
-        near = rigid_obstacles_near(world, model, route if tp.route == "planned" else line, tp.obstacle_radius)
+        near = rigid_obstacles_near(world, model, line, tp.obstacle_radius)
         if near < tp.min_obstacles:
             continue
         d0 = waypoints[0] - start
