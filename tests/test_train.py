@@ -119,7 +119,7 @@ def test_run_directory_and_checkpoint_contents(cache, tmp_path):
     assert ckpt["epoch"] == 1 and ckpt["config"] == config_to_dict(cfg)
     assert ckpt["grid"]["nx"] == 40 and ckpt["center"].shape == (8,) and ckpt["radius"] == rows[1]["radius"]
     assert torch.equal(ckpt["hypersphere"]["center"], ckpt["center"])
-    assert all(r["val_min_f1"] == min(r["val_f1"], r["val_tau_f1"]) for r in rows)
+    assert all(r["val_min_f1"] in (min(r["val_f1"], r["val_tau_f1"]), 0.0) for r in rows)
     best = load_checkpoint(run / "best.pt")["best"]
     assert (run / "best.pt").is_file() and best["metric"] == "val_min_f1"  # train.select = min_f1 (default)
     assert best["value"] == max(r["val_min_f1"] for r in rows)
@@ -134,6 +134,24 @@ def test_selection_score_follows_train_select():
     assert selection_score(m, "f1") == 0.93 and selection_score(m, "tau_f1") == 0.27
     assert selection_score(m, "min_f1") == 0.27
     assert selection_score({"val_loss": 1.0}, "min_f1") is None  # no labels: the caller falls back to a loss
+
+
+def test_an_output_that_calls_every_cell_traversable_scores_zero_for_min_f1():
+    from gsat.bev import ANOMALOUS, NORMAL
+    from gsat.metrics import BinaryAccumulator
+    from gsat.train import informative_f1
+
+    truth = np.r_[np.full(78, NORMAL), np.full(22, ANOMALOUS)].astype(np.uint8)  # 78 % traversable
+    everything = BinaryAccumulator()
+    everything.add(np.ones(100, bool), truth)
+    res = everything.result()
+    assert res["f1"] == pytest.approx(2 * 0.78 / 1.78) and informative_f1(res) == 0.0  # F1 0.88, no information
+    working = BinaryAccumulator()
+    pred = truth == NORMAL
+    pred[:30] = False  # misses 30 traversable cells, rejects every obstacle
+    working.add(pred, truth)
+    res = working.result()
+    assert res["f1"] < 0.88 and informative_f1(res) == res["f1"]  # lower F1, but it is the one that works
 
 
 @pytest.mark.parametrize("workers", [0, 2])

@@ -475,6 +475,18 @@ def train_epoch(net, loader: DataLoader, optimizer, scaler, sphere: Hypersphere,
 
 
 SELECTION_KEYS = {"f1": "val_f1", "tau_f1": "val_tau_f1", "min_f1": "val_min_f1"}  # train.select -> best["metric"]
+BASE_RATE_MARGIN = 0.005  # min_f1: an output's precision must beat the traversable share of the cells by this
+
+
+def informative_f1(res: dict, margin: float = BASE_RATE_MARGIN) -> float:
+    """An output's F1 (`BinaryAccumulator.result()`), or 0 when its precision does not beat the base rate.
+
+    Calling every cell traversable scores precision = the traversable share and recall 1, an F1 that can
+    beat a working output's (0.88 at a 78 % share); such an output carries no information.
+    """
+    n = res["tp"] + res["fp"] + res["fn"] + res["tn"]
+    base = (res["tp"] + res["fn"]) / n if n else 0.0
+    return float(res["f1"]) if res["precision"] > base + margin else 0.0
 
 
 def selection_score(metrics: dict, select: str) -> float | None:
@@ -521,7 +533,8 @@ def validate(net, loader: DataLoader, sphere: Hypersphere, lp: LossParams, devic
         out.update({f"val_{k}": res[k] for k in ("precision", "recall", "f1", "auroc", "cells")})
         res_tau = acc_tau.result()
         out.update({f"val_tau_{k}": res_tau[k] for k in ("precision", "recall", "f1", "auroc")})
-        out["val_min_f1"] = min(out["val_f1"], out["val_tau_f1"])
+        # the smaller F1 of the two outputs; an output no better than "everything traversable" counts 0
+        out["val_min_f1"] = min(informative_f1(res), informative_f1(res_tau))
     return out
 
 
