@@ -113,21 +113,12 @@ def test_short_truth_mission_in_a_small_world_succeeds_and_reports(tmp_path):
 def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world60):
     from gsat.bev import Grid
     from gsat.compare import terrain_classes
-    from gsat.mapping import LocalMap
     from gsat.navigate import MapAudit, audit_table
-    from gsat.sim.nav import TruthPredictor
+    from gsat.sim.nav import BlindPredictor, TruthPredictor
 
     world, model = world60
     grid = Grid.centered(8.0, 8.0, 0.15)
     truth = TruthPredictor(model, grid)
-
-    class AllFree:
-        name = "free"
-
-        def predict_at(self, points, pose):
-            lm = truth.predict_at(points, pose)
-            ones = np.where(lm.observed, 1.0, np.nan).astype(np.float32)
-            return LocalMap(grid, ones, 1 - ones, ones, lm.elevation, lm.observed)
 
     trial = make_trials(world, model, 1, seed=0, params=TrialParams(approach_min=5.0, approach_max=7.0, margin=6.0))[0]
     pose = np.eye(4)
@@ -136,7 +127,7 @@ def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world
     yy, xx = np.meshgrid(np.arange(-3.9, 4.0, 0.05), np.arange(-3.9, 4.0, 0.05), indexing="ij")
     points = np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1)  # one point in every local cell
     classes = terrain_classes(world.npz_arrays())
-    a, b = MapAudit(truth, model, grid, classes), MapAudit(AllFree(), model, grid, classes)
+    a, b = MapAudit(truth, model, grid, classes), MapAudit(BlindPredictor(grid), model, grid, classes)
     for _ in range(2):
         a.predict_at(points, pose)
         b.predict_at(points, pose)
