@@ -168,3 +168,34 @@ def test_existing_bag_is_refused_before_any_work(tmp_path):
     with pytest.raises(FileExistsError, match="exists"):
         simulate("trail", "wheeled", 0, 2, "00", tmp_path / "out", bag=bag, overrides=SMALL, progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_operator_can_be_sent_over_hillsides():
+    """cross_country_share, slope_share and a lower tau_cost: the operator climbs steeper ground, never blocked."""
+    base = ["world.size=60", "drive.excursion_share=0.8"]
+    steep = [*base, "drive.cross_country_share=0.6", "drive.slope_share=1.0", "drive.tau_cost=2"]
+    slopes = []
+    for overrides in (base, steep):
+        cfg = sim_config("hill", overrides, "legged")
+        world = build_world("hill", 2, cfg)
+        run = drive(world, "legged", cfg, 600, route_seed=4)
+        ix, iy = nearest_cell(world.grid, run.base[:, :2])
+        assert not world.models["legged"].blocked[ix, iy].any()
+        slopes.append(np.degrees(np.arctan(np.hypot(world.factors.gx, world.factors.gy)[ix, iy])))
+    assert np.percentile(slopes[1], 90) > np.percentile(slopes[0], 90) + 1.0
+
+
+def test_cross_country_goal_lies_in_reach_and_clear():
+    from gsat.sim.route import cross_country_goal, make_planner
+
+    cfg = sim_config("hill", ["world.size=60"], "legged")
+    world = build_world("hill", 2, cfg)
+    planner = make_planner(world, world.models["legged"], cfg.drive, 1, 1)
+    rng = np.random.default_rng(0)
+    pos = np.array([0.0, 0.0])
+    for _ in range(20):
+        goal = cross_country_goal(world, planner, pos, rng)
+        assert 6.0 - 0.2 < np.hypot(*(goal - pos)) < 15.0 + 0.2
+        gi, gj = nearest_cell(world.grid, goal[None])
+        assert planner.allowed[gi, gj].all() and (planner.clearance[gi, gj] >= 0.8).all()
+    assert cross_country_goal(world, planner, pos, rng, 100.0, 101.0) is None  # nothing that far in a 60 m world

@@ -223,8 +223,13 @@ class DriveConfig:
     side_keep: float = 0.85  # probability that a goal lies on the preferred side
     excursion_share: float = 0.5  # legged: share of goals in low bushes / rough patches / grass off trail
     low_bush_share: float = 0.5  # legged: share of those excursions aimed at a low bush when one is in reach
+    cross_country_share: float = 0.0  # share of goals anywhere the platform can go 6-15 m away (over hillsides)
+    slope_share: float = 0.0  # legged: share of the other excursions aimed at a climbable slope when one is in reach
+    slope_min_deg: float = 12.0  # [deg] a slope goal's ground is at least this steep ...
+    slope_margin_deg: float = 3.0  # [deg] ... and this much below the platform's max_slope_deg
     grass_share: float = 0.35  # wheeled: share of goals on open grass beside the trail (RELLIS-like driving)
     plan_resolution: float = 0.4  # [m] planning grid
+    tau_cost: float = 8.0  # route cost per metre of (1 - ground-truth tau): how much the operator avoids hard ground
     drift: float = 0.0  # SLAM drift: translation random walk [m per sqrt(m) travelled]
     drift_yaw_deg: float = 0.0  # [deg per sqrt(m)] heading random walk
     substeps: int = 5  # integration steps per 0.1 s frame

@@ -4,8 +4,11 @@ The operator drives the main loop in one direction (chosen by the route seed), k
 one side of the trail. Both operators leave the trail for a share of their goals, as a human operator of
 an off-road platform does: the wheeled one onto open grass it can drive on, the legged one into low
 bushes, rough ground and grass. Without such experience no self-supervised method can learn that grass,
-labelled normal by the ontology, is traversable. Paths between goals are Dijkstra shortest paths on an 8-connected
-planning grid whose cells keep `radius` clearance to every cell the platform cannot enter.
+labelled normal by the ontology, is traversable. Optionally (`drive.cross_country_share`, `drive.slope_share`,
+a lower `drive.tau_cost`) the operator also heads across the hillsides: goals anywhere within 6-15 m and on
+climbable slopes, as the navigation benchmark's recordings do. Paths between goals are Dijkstra shortest
+paths on an 8-connected planning grid whose cells keep `radius` clearance to every cell the platform cannot
+enter.
 """
 
 from __future__ import annotations
@@ -60,7 +63,7 @@ def make_planner(world, model: PlatformModel, cfg: DriveConfig, direction: int, 
     main = on & (t.trail_id == 0)
     cost = (
         1.0
-        + 8.0 * (1.0 - gt)
+        + cfg.tau_cost * (1.0 - gt)
         + model.cfg.off_trail_cost * ~on
         + model.cfg.bush_cost * (r["veg_kind"] == LOW_BUSH_VEG)
         + 4.0 * main * ((t.trail_lat - lat_pref) / hw) ** 2
@@ -142,13 +145,16 @@ def smooth_path(points: np.ndarray, planner: Planner, radius: float, window: flo
 
 
 def excursion_goal(world, planner: Planner, anchor: np.ndarray, rng: np.random.Generator,
-                   legged: bool = True, low_bush_share: float = 0.5) -> np.ndarray | None:
-    """A reachable off-trail cell 2-10 m from `anchor`, or None: low bushes, rough ground or grass (legged),
-    open grass the platform drives on well (wheeled).
+                   legged: bool = True, low_bush_share: float = 0.5, slope_share: float = 0.0,
+                   slope_deg: tuple[float, float] = (12.0, 24.0)) -> np.ndarray | None:
+    """A reachable off-trail cell 2-10 m from `anchor`, or None: low bushes, slopes, rough ground or grass
+    (legged), open grass the platform drives on well (wheeled).
 
     Legged: with probability `low_bush_share` the goal lies in a low bush when one is in reach (low
     bushes are ~2 % of the off-trail cells: drawn uniformly, the goals were almost always grass and the
-    recorded legged data held no low-bush positives at all).
+    recorded legged data held no low-bush positives at all); otherwise, with probability `slope_share`,
+    on ground whose slope lies in `slope_deg` [deg] (the route planner prefers gentle ground, so without
+    such goals the drives of the hill world climbed a median 3-10 deg while its hillsides reach 25 deg).
     """
     g = world.grid
     r = world.rasters
@@ -160,8 +166,25 @@ def excursion_goal(world, planner: Planner, anchor: np.ndarray, rng: np.random.G
         bush = np.flatnonzero(reach & (r["veg_kind"] == LOW_BUSH_VEG))
         other = np.flatnonzero(reach & ((world.factors.rho > 0.02) | grass))
         flat = bush if len(bush) and (rng.random() < low_bush_share or len(other) == 0) else other
+        if flat is other and slope_share > 0 and rng.random() < slope_share:
+            tan = np.hypot(world.factors.gx, world.factors.gy)  # (nx, ny) ground slope (tan)
+            lo, hi = np.tan(np.radians(slope_deg))
+            steep = np.flatnonzero(reach & (tan >= lo) & (tan <= hi))
+            flat = steep if len(steep) else other
     else:
         flat = np.flatnonzero(reach & grass & (r["gt_wheeled"] >= 0.9))
+    if len(flat) == 0:
+        return None
+    c = int(rng.choice(flat))
+    return np.array([X.ravel()[c], Y.ravel()[c]])
+
+
+def cross_country_goal(world, planner: Planner, pos: np.ndarray, rng: np.random.Generator,
+                       min_distance: float = 6.0, max_distance: float = 15.0) -> np.ndarray | None:
+    """A cell the platform can reach `min_distance`-`max_distance` [m] from `pos`, drawn uniformly, or None."""
+    X, Y = cell_centres(world.grid)
+    d = np.hypot(X - pos[0], Y - pos[1])
+    flat = np.flatnonzero(planner.allowed & (planner.clearance >= 0.8) & (d > min_distance) & (d < max_distance))
     if len(flat) == 0:
         return None
     c = int(rng.choice(flat))
@@ -195,10 +218,13 @@ def plan_route(world, model: PlatformModel, cfg: DriveConfig, rng: np.random.Gen
     while total < length and misses < 12:
         k = (k + direction * step) % m
         goal = None
+        if cfg.cross_country_share > 0 and rng.random() < cfg.cross_country_share:
+            goal = cross_country_goal(world, planner, pos, rng)
         share = cfg.excursion_share if model.name == "legged" else cfg.grass_share
-        if rng.random() < share:
+        if goal is None and rng.random() < share:
             goal = excursion_goal(world, planner, loop.points[k], rng, legged=model.name == "legged",
-                                  low_bush_share=cfg.low_bush_share)
+                                  low_bush_share=cfg.low_bush_share, slope_share=cfg.slope_share,
+                                  slope_deg=(cfg.slope_min_deg, model.cfg.max_slope_deg - cfg.slope_margin_deg))
         off_trail = goal is not None
         goal = trail_goal(k) if goal is None else goal
         path = shortest_path(planner, pos, goal, factor)
