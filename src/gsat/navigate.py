@@ -87,7 +87,11 @@ LABELS = {"dem-trav": "DEM-Trav", "lesta": "LeSTA", "gsat": "GSAT (ours)", "trut
 MANIFEST = "nav_models.json"
 # The operator of the training drives: most goals off the trail (low bushes, rough ground) and little
 # preference for trails, so that the Husky crosses uneven road, slopes and low bushes (paper Sec. VI-B).
-RECORD_OVERRIDES = {"drive.excursion_share": 0.8, "platform.off_trail_cost": 0.3}
+# Half the goals lie anywhere 6-15 m away and half the other excursions on 12-24 deg slopes, on routes that
+# shy away from hard ground less (tau_cost 2 instead of 8): without them the five drives climbed a median
+# 3-11 deg (90th percentile 10-19 deg) while the test routes cross a median 15 deg (90th percentile 24 deg).
+RECORD_OVERRIDES = {"drive.excursion_share": 0.8, "platform.off_trail_cost": 0.3, "drive.cross_country_share": 0.5,
+                    "drive.slope_share": 0.5, "drive.tau_cost": 2.0}
 ROUTES = ("straight", "planned")  # how a trial's local goals are laid (TrialParams.route)
 PAPER = {"dem-trav": (4, 6.6), "lesta": (6, 4.6), "gsat": (10, 0.2)}  # Table III: successes / 10, collisions
 
