@@ -62,7 +62,8 @@ def test_map_bag_equals_map_of_the_folder(recorded, kind):
     # the last float32 bit of a few levelled points; point order differs too (pillarize ignores it).
     np.testing.assert_allclose(b.elevation, a.elevation, atol=1e-5, equal_nan=True)
     np.testing.assert_allclose(b.traversability, a.traversability, atol=1e-2, equal_nan=True)
-    np.testing.assert_allclose(b.anomaly, a.anomaly, atol=5e-2, equal_nan=True)
+    # d / r reaches 10-15 far outside the sphere, where those float32 bits move it by up to ~0.5 %.
+    np.testing.assert_allclose(b.anomaly, a.anomaly, rtol=1e-2, atol=5e-2, equal_nan=True)
     # Output bag stamped like the input scans (exact header stamps [ns]).
     out_bag = root / f"m_bag_{kind}" / "maps"
     in_stamps = [int(round(t * 1e9)) for t in np.loadtxt(root / f"sim_{kind}" / "00" / "times.txt", ndmin=1)]
