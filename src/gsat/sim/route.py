@@ -144,6 +144,25 @@ def smooth_path(points: np.ndarray, planner: Planner, radius: float, window: flo
     return np.where(ok[:, None], sm, pts)
 
 
+GOAL_CLEARANCE = 0.8  # [m] an operator's goal keeps this distance to every cell the platform cannot enter
+
+
+def _goal_ring(world, planner: Planner, centre: np.ndarray, d_min: float, d_max: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cell centres X, Y (nx, ny) [m] and the clear, allowed cells d_min-d_max [m] from `centre` (nx, ny) bool."""
+    X, Y = cell_centres(world.grid)
+    d = np.hypot(X - centre[0], Y - centre[1])
+    return X, Y, planner.allowed & (planner.clearance >= GOAL_CLEARANCE) & (d > d_min) & (d < d_max)
+
+
+def _draw_goal(X: np.ndarray, Y: np.ndarray, flat: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
+    """The centre (2,) [m] of one of the raveled cells `flat`, drawn uniformly, or None when there is none."""
+    if len(flat) == 0:
+        return None
+    c = int(rng.choice(flat))
+    return np.array([X.ravel()[c], Y.ravel()[c]])
+
+
 def excursion_goal(world, planner: Planner, anchor: np.ndarray, rng: np.random.Generator,
                    legged: bool = True, low_bush_share: float = 0.5, slope_share: float = 0.0,
                    slope_deg: tuple[float, float] = (12.0, 24.0)) -> np.ndarray | None:
@@ -156,39 +175,29 @@ def excursion_goal(world, planner: Planner, anchor: np.ndarray, rng: np.random.G
     on ground whose slope lies in `slope_deg` [deg] (the route planner prefers gentle ground, so without
     such goals the navigation benchmark's drives climbed a median 3-11 deg; its test routes cross 15 deg).
     """
-    g = world.grid
     r = world.rasters
-    X, Y = cell_centres(g)
-    d = np.hypot(X - anchor[0], Y - anchor[1])
+    X, Y, reach = _goal_ring(world, planner, anchor, 2.0, 10.0)
     grass = (r["veg_kind"] == GRASS_VEG) & ~world.terrain.on_trail
-    reach = planner.allowed & (planner.clearance >= 0.8) & (d > 2.0) & (d < 10.0)
-    if legged:
-        bush = np.flatnonzero(reach & (r["veg_kind"] == LOW_BUSH_VEG))
-        other = np.flatnonzero(reach & ((world.factors.rho > 0.02) | grass))
-        flat = bush if len(bush) and (rng.random() < low_bush_share or len(other) == 0) else other
-        if flat is other and slope_share > 0 and rng.random() < slope_share:
-            tan = np.hypot(world.factors.gx, world.factors.gy)  # (nx, ny) ground slope (tan)
-            lo, hi = np.tan(np.radians(slope_deg))
-            steep = np.flatnonzero(reach & (tan >= lo) & (tan <= hi))
-            flat = steep if len(steep) else other
-    else:
-        flat = np.flatnonzero(reach & grass & (r["gt_wheeled"] >= 0.9))
-    if len(flat) == 0:
-        return None
-    c = int(rng.choice(flat))
-    return np.array([X.ravel()[c], Y.ravel()[c]])
+    if not legged:
+        return _draw_goal(X, Y, np.flatnonzero(reach & grass & (r["gt_wheeled"] >= 0.9)), rng)
+    bush = np.flatnonzero(reach & (r["veg_kind"] == LOW_BUSH_VEG))
+    other = np.flatnonzero(reach & ((world.factors.rho > 0.02) | grass))
+    if len(bush) and (rng.random() < low_bush_share or len(other) == 0):
+        return _draw_goal(X, Y, bush, rng)
+    if slope_share > 0 and rng.random() < slope_share:
+        tan = np.hypot(world.factors.gx, world.factors.gy)  # (nx, ny) ground slope (tan)
+        lo, hi = np.tan(np.radians(slope_deg))
+        steep = np.flatnonzero(reach & (tan >= lo) & (tan <= hi))
+        if len(steep):
+            return _draw_goal(X, Y, steep, rng)
+    return _draw_goal(X, Y, other, rng)
 
 
 def cross_country_goal(world, planner: Planner, pos: np.ndarray, rng: np.random.Generator,
                        min_distance: float = 6.0, max_distance: float = 15.0) -> np.ndarray | None:
     """A cell the platform can reach `min_distance`-`max_distance` [m] from `pos`, drawn uniformly, or None."""
-    X, Y = cell_centres(world.grid)
-    d = np.hypot(X - pos[0], Y - pos[1])
-    flat = np.flatnonzero(planner.allowed & (planner.clearance >= 0.8) & (d > min_distance) & (d < max_distance))
-    if len(flat) == 0:
-        return None
-    c = int(rng.choice(flat))
-    return np.array([X.ravel()[c], Y.ravel()[c]])
+    X, Y, reach = _goal_ring(world, planner, pos, min_distance, max_distance)
+    return _draw_goal(X, Y, np.flatnonzero(reach), rng)
 
 
 def plan_route(world, model: PlatformModel, cfg: DriveConfig, rng: np.random.Generator, length: float) -> Route:
