@@ -148,11 +148,60 @@ def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world
     assert "| low bush | 0-2.5m |" in text and "1.00" in text
 
 
+def test_map_correction_turns_wrong_maps_into_the_truth_on_the_chosen_classes(world60):
+    from gsat.bev import Grid
+    from gsat.compare import TERRAIN_CLASSES, terrain_classes
+    from gsat.mapping import LocalMap
+    from gsat.navigate import MapCorrection, correction_classes
+    from gsat.sim.nav import BlindPredictor, TruthPredictor, local_cell_centres, world_cells
+
+    world, model = world60
+    grid = Grid.centered(8.0, 8.0, 0.15)
+    trial = make_trials(world, model, 1, seed=0, params=TrialParams(approach_min=5.0, approach_max=7.0, margin=6.0))[0]
+    pose = np.eye(4)
+    pose[:2, 3] = trial.info["patch_centre"]
+    pose[2, 3] = 0.75
+    yy, xx = np.meshgrid(np.arange(-3.9, 4.0, 0.05), np.arange(-3.9, 4.0, 0.05), indexing="ij")
+    points = np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1)
+    classes = terrain_classes(world.npz_arrays())
+    truth = TruthPredictor(model, grid).predict_at(points, pose).traversability
+
+    class Walls:  # every observed cell an obstacle
+        def predict(self, pts):
+            lm = BlindPredictor(grid).predict(pts)
+            return LocalMap(grid, lm.traversability * 0.0, lm.anomaly, lm.normal, lm.elevation, lm.observed)
+
+    missed = MapCorrection(BlindPredictor(grid), model, grid, classes, "missed")
+    np.testing.assert_array_equal(missed.predict_at(points, pose).traversability, truth)
+    assert missed.corrected == int((truth == 0).sum()) > 0
+    false = MapCorrection(Walls(), model, grid, classes, "false")
+    np.testing.assert_array_equal(false.predict_at(points, pose).traversability, truth)
+    assert MapCorrection(TruthPredictor(model, grid), model, grid, classes, "false").predict_at(
+        points, pose).traversability.tolist() == truth.tolist()
+
+    # Only the chosen class changes: the blind map's obstacles of one class (the commonest blocked one here).
+    ix, iy = world_cells(local_cell_centres(grid), pose, model.f.grid)
+    local_cls = classes[ix, iy].reshape(grid.shape)
+    name = ("other", *TERRAIN_CLASSES)[int(np.bincount(local_cls[truth == 0]).argmax())]
+    codes = correction_classes(f"road,{name}")
+    assert codes == (1, ("other", *TERRAIN_CLASSES).index(name)) and correction_classes("all") is None
+    part = MapCorrection(BlindPredictor(grid), model, grid, classes, "missed", codes).predict_at(points, pose)
+    changed = part.traversability == 0
+    assert changed.any() and (changed == ((truth == 0) & np.isin(local_cls, codes))).all()
+    assert changed.sum() < (truth == 0).sum()  # other classes are blocked here too, and stay free
+    with pytest.raises(ValueError, match="terrain class 'bush'"):
+        correction_classes("bush")
+    with pytest.raises(ValueError, match="correction 'both'"):
+        MapCorrection(BlindPredictor(grid), model, grid, classes, "both")
+
+
 def test_short_dem_trav_mission_runs_and_is_deterministic():
     kwargs = dict(world_seed=3, trials=1, overrides=SMALL, progress=False, params=NavParams(time_limit=6.0),
                   trial_params=dataclasses.replace(SHORT, truth_check=False))  # no 6 s truth mission completes
     a = navigate("dem-trav", **kwargs, audit=True)
     b = navigate("dem-trav", **kwargs)
+    c = navigate("dem-trav", **kwargs, correct="missed")
+    assert c["correct"] == "missed" and c["per_trial"][0]["collisions"] == 0
     assert "dem-trav_map_audit" in a and "| slope | 0-2.5m |" in a["audit_table"] and "audit_table" not in b
     assert a["per_trial"][0]["steps"] == 60 or a["dem-trav_success"] == 1
     for key in ("steps", "path_length_m", "collisions", "reason"):
@@ -186,6 +235,8 @@ def test_cli_reports_bad_navigation_arguments_without_a_traceback(tmp_path, caps
     assert main(["navigate", "--method", "gsat", "--checkpoint", str(tmp_path / "bad.pt"), "--trials", "1"]) == 2
     err = capsys.readouterr().err
     assert "bad.pt: not a readable gsat checkpoint" in err and "weights_only" not in err
+    assert main(["navigate", "--method", "blind", "--correct", "false", "--correct-classes", "bush"]) == 2
+    assert "terrain class 'bush'" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:  # argparse: the two protocols only
         main(["navigate", "--method", "blind", "--route", "global"])
     assert exc.value.code == 2 and "straight" in capsys.readouterr().err
@@ -267,7 +318,10 @@ def test_cli_prepare_trains_the_models_then_runs_or_stops(tmp_path, monkeypatch,
     assert calls["navigate"]["models"] == models and calls["navigate"]["trials"] == 2
     calls.pop("navigate")
     assert main(["navigate", "--method", "truth", "--trials", "1"]) == 0  # the oracle costmap needs no models
-    assert calls["navigate"]["method"] == "truth"
+    assert calls["navigate"]["method"] == "truth" and calls["navigate"]["correct"] is None
+    calls.pop("navigate")
+    assert main(["navigate", "--method", "blind", "--correct", "missed", "--correct-classes", "rock,tree"]) == 0
+    assert (calls["navigate"]["correct"], calls["navigate"]["correct_classes"]) == ("missed", "rock,tree")
     with pytest.raises(SystemExit):  # the oracle is a navigation method only: `gsat map` has no truth maps
         main(["map", "--method", "truth"])
     assert main(["navigate", "--prepare"]) == 2  # needs --models

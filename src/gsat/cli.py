@@ -373,7 +373,8 @@ def cmd_navigate(args) -> int:
         result = navigate(method="all" if args.all else args.method, checkpoint=args.checkpoint,
                           lesta_checkpoint=args.lesta_checkpoint, world_seed=args.world_seed, trials=args.trials,
                           json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set,
-                          audit=args.audit, trial_params=TrialParams(route=args.route))
+                          audit=args.audit, trial_params=TrialParams(route=args.route), correct=args.correct,
+                          correct_classes=args.correct_classes)
     except ValueError as exc:  # the benchmark's own argument checks (world seed, missing checkpoints)
         raise CommandError(str(exc)) from exc
     print(result.get("table") or json.dumps({k: v for k, v in result.items() if not isinstance(v, list)},
@@ -625,6 +626,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--audit", action="store_true",
                    help="also score every local map against the truth, per terrain class and range: the share of "
                         "free cells called obstacles and of blocked cells called free")
+    p.add_argument("--correct", choices=["false", "missed"],
+                   help="oracle ablation: take this error of each map from the truth (false: free cells called "
+                        "obstacles become free; missed: blocked cells called free become obstacles), so the "
+                        "missions show what the error alone costs")
+    p.add_argument("--correct-classes", metavar="CLASSES", default="all",
+                   help="terrain classes --correct applies to: all, or a comma-separated list of other, road, "
+                        "grass, low bush, high bush, rock, tree, slope")
     g = p.add_argument_group("training the models first (--prepare; the protocol: hill world, 80/20 split)")
     g.add_argument("--prepare", action="store_true",
                    help="record the Husky's drives and train GSAT and LeSTA into --models (kept if already there), "

@@ -36,7 +36,9 @@ Protocol
   (means over the successful trials; `_all` variants over every trial), failure reasons, what the
   collisions touched (object class, 'slope or step' or 'world edge'); with `audit`
   (`gsat navigate --audit`) also how each method's local maps err against the truth during its missions,
-  per terrain class and range band (`MapAudit`): free cells called obstacles, blocked cells called free.
+  per terrain class and range band (`MapAudit`): free cells called obstacles, blocked cells called free;
+  with `correct` (`gsat navigate --correct false|missed`) each method runs with one of the two errors taken
+  from the truth (`MapCorrection`), which shows what that error alone costs in closed loop.
 """
 
 from __future__ import annotations
@@ -423,6 +425,67 @@ class MapAudit:
         return out
 
 
+CORRECTIONS = ("false", "missed")  # what `MapCorrection` takes from the truth
+
+
+class MapCorrection:
+    """A mapping method with one kind of its errors replaced by the truth, on chosen terrain classes.
+
+    An oracle ablation of closed-loop navigation: `kind` "false" calls every free cell (the platform's
+    truth) of `classes` that the method calls an obstacle free (traversability 1), "missed" calls every
+    blocked cell of `classes` that it calls free an obstacle (0). The other cells, the unknown ones and
+    the method's other error are left as they are, so a mission's outcome shows how much that error alone
+    costs. classes: terrain-class codes (`gsat.compare.terrain_classes`: 0 other, 1 + index in TERRAIN_CLASSES).
+    """
+
+    def __init__(self, method, model: PlatformModel, grid: Grid, classes: np.ndarray, kind: str,
+                 correct_classes: tuple[int, ...] | None = None, threshold: float = 0.5):
+        if kind not in CORRECTIONS:
+            raise ValueError(f"correction {kind!r}: expected one of {', '.join(CORRECTIONS)}")
+        if classes.shape != model.blocked.shape:
+            raise ValueError(f"terrain classes {classes.shape} and platform truth {model.blocked.shape} differ")
+        self.method, self.model, self.kind, self.threshold = method, model, kind, float(threshold)
+        self.name = f"{getattr(method, 'name', 'method')}+{kind}"
+        self.grid = grid
+        sel = np.zeros(256, bool)
+        sel[list(range(256) if correct_classes is None else correct_classes)] = True
+        self.selected = sel[classes]  # (nx, ny) bool on the world grid
+        self.local = local_cell_centres(grid)  # (C, 2) [m]
+        self.corrected = 0  # cells changed, over every map made
+
+    def predict_at(self, points: np.ndarray, pose: np.ndarray):
+        """The method's local map of a levelled scan at pose (4, 4) world <- sensor, with the chosen errors fixed."""
+        lm = method_map(self.method, points, pose)
+        ix, iy = world_cells(self.local, pose, self.model.f.grid)
+        blocked = self.model.blocked[ix, iy].reshape(self.grid.shape)
+        chosen = self.selected[ix, iy].reshape(self.grid.shape)
+        trav = lm.traversability.copy()
+        known = np.isfinite(trav)
+        if self.kind == "false":
+            fix = known & chosen & ~blocked & (trav < self.threshold)
+            trav[fix] = 1.0
+        else:
+            fix = known & chosen & blocked & (trav >= self.threshold)
+            trav[fix] = 0.0
+        self.corrected += int(fix.sum())
+        return dataclasses.replace(lm, traversability=trav)
+
+
+def correction_classes(names: str | None) -> tuple[int, ...] | None:
+    """Terrain-class codes of a comma-separated list of TERRAIN_CLASSES names and 'other' (None: every class)."""
+    from gsat.compare import TERRAIN_CLASSES
+
+    if not names or names == "all":
+        return None
+    known = ("other", *TERRAIN_CLASSES)
+    codes = []
+    for n in (x.strip() for x in names.split(",")):
+        if n not in known:
+            raise ValueError(f"terrain class {n!r}: expected 'all' or some of {', '.join(known)}")
+        codes.append(known.index(n))
+    return tuple(codes)
+
+
 def audit_table(audits: dict[str, dict]) -> str:
     """Markdown: per terrain class, each method's false-obstacle / missed-obstacle rates per range band."""
     names = list(audits)
@@ -522,17 +585,24 @@ def navigate(
     device: str = "cpu",
     progress: bool = True,
     audit: bool = False,
+    correct: str | None = None,
+    correct_classes: str | None = None,
 ) -> dict:
     """Run the navigation benchmark for one method or 'all' (Table III); returns (and writes) the results.
 
     `models` is a `prepare_nav_models` folder (checkpoints and the training world seed come from its
     nav_models.json unless given). Raises ValueError when `world_seed` is the training world's seed.
     `audit`: also score every local map against the truth (`MapAudit`): `{method}_map_audit` and
-    `audit_table` in the results.
+    `audit_table` in the results. `correct` ("false" | "missed"): run each method with that error taken
+    from the truth on `correct_classes` (comma-separated terrain classes, default all; `MapCorrection`),
+    an oracle ablation of what the error costs in closed loop.
     """
     t_start = time.perf_counter()
     if trials < 1:
         raise ValueError(f"trials must be at least 1, got {trials}")
+    if correct is not None and correct not in CORRECTIONS:
+        raise ValueError(f"correct {correct!r}: expected one of {', '.join(CORRECTIONS)}")
+    codes = correction_classes(correct_classes)
     if models is not None and not (Path(models) / MANIFEST).is_file():
         raise FileNotFoundError(f"{models}: no {MANIFEST} (written by prepare_nav_models)")
     manifest = read_manifest(models) or read_manifest(checkpoint) or read_manifest(lesta_checkpoint)
@@ -558,13 +628,16 @@ def navigate(
     results: dict[str, list[TrialResult]] = {}
     per_trial = []
     audits: dict[str, MapAudit] = {}
-    if audit:
+    if audit or correct:
         from gsat.compare import terrain_classes
 
         classes = terrain_classes(world.npz_arrays())
     with torch_threads(1):
         for name in names:
             nav = Navigator(world, model, methods[name], params, caster, sensor)
+            if correct:
+                nav.method = MapCorrection(nav.method, model, nav.local_grid, classes, correct, codes,
+                                           params.obstacle_threshold)
             if audit:  # the Navigator maps through the audit
                 nav.method = audits[name] = MapAudit(nav.method, model, nav.local_grid, classes,
                                                      params.obstacle_threshold)
@@ -589,6 +662,8 @@ def navigate(
         "methods": names,
         "checkpoint": None if checkpoint is None else str(checkpoint),
         "lesta_checkpoint": None if lesta_checkpoint is None else str(lesta_checkpoint),
+        "correct": correct,
+        "correct_classes": correct_classes if correct else None,
     }
     for name, s in summaries.items():
         out.update({f"{name}_{k}": v for k, v in s.items()})

@@ -199,3 +199,29 @@ def test_cross_country_goal_lies_in_reach_and_clear():
         gi, gj = nearest_cell(world.grid, goal[None])
         assert planner.allowed[gi, gj].all() and (planner.clearance[gi, gj] >= 0.8).all()
     assert cross_country_goal(world, planner, pos, rng, 100.0, 101.0) is None  # nothing that far in a 60 m world
+
+
+def test_bush_goals_put_the_operator_in_low_bushes():
+    """bush_goal_share: goals in drivable low bushes up to 25 m away; the drive spends more time in them."""
+    from gsat.sim.platform import LOW_BUSH_VEG
+    from gsat.sim.route import bush_goal, make_planner
+
+    base = ["world.size=60", "drive.excursion_share=0.8", "drive.low_bush_share=0.0", "legged.bush_cost=0.5",
+            "objects.low_bush_patches=12", "objects.low_bushes_per_patch=45"]  # the navigation world's bushes
+    cfg = sim_config("hill", base, "legged")
+    world = build_world("hill", 2, cfg)
+    planner = make_planner(world, world.models["legged"], cfg.drive, 1, 1)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        goal = bush_goal(world, planner, np.zeros(2), rng)
+        gi, gj = nearest_cell(world.grid, goal[None])
+        assert world.rasters["veg_kind"][gi, gj] == LOW_BUSH_VEG and 3.0 - 0.2 < np.hypot(*goal) < 25.0 + 0.2
+        assert planner.allowed[gi, gj].all()
+    shares = []
+    for overrides in (base, [*base, "drive.bush_goal_share=0.5"]):
+        cfg = sim_config("hill", overrides, "legged")
+        run = drive(world, "legged", cfg, 600, route_seed=4)
+        ix, iy = nearest_cell(world.grid, run.base[:, :2])
+        assert not world.models["legged"].blocked[ix, iy].any()
+        shares.append(float(np.mean(world.rasters["veg_kind"][ix, iy] == LOW_BUSH_VEG)))
+    assert shares[1] > shares[0] + 0.05, shares

@@ -224,6 +224,7 @@ class DriveConfig:
     excursion_share: float = 0.5  # legged: share of goals in low bushes / rough patches / grass off trail
     low_bush_share: float = 0.5  # legged: share of those excursions aimed at a low bush when one is in reach
     cross_country_share: float = 0.0  # share of goals anywhere the platform can go 6-15 m away (over hillsides)
+    bush_goal_share: float = 0.0  # share of goals in a drivable low bush 3-25 m away (the operator seeks the patches)
     slope_share: float = 0.0  # legged: share of the other excursions aimed at a climbable slope when one is in reach
     slope_min_deg: float = 12.0  # [deg] a slope goal's ground is at least this steep ...
     slope_margin_deg: float = 3.0  # [deg] ... and this much below the platform's max_slope_deg
@@ -425,7 +426,8 @@ def validate(cfg: SimConfig) -> None:
         raise ConfigError("drive: need 0 < speed_min <= speed_mean <= speed_max")
     if d.substeps < 1:
         raise ConfigError("drive.substeps: must be at least 1")
-    for name in ("excursion_share", "low_bush_share", "grass_share"):
+    for name in ("excursion_share", "low_bush_share", "grass_share", "cross_country_share", "bush_goal_share",
+                 "slope_share"):
         if not 0.0 <= getattr(d, name) <= 1.0:
             raise ConfigError(f"drive.{name}: must lie in [0, 1], got {getattr(d, name)}")
     if cfg.lidar.porous_rounds < 1:

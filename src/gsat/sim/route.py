@@ -200,6 +200,17 @@ def cross_country_goal(world, planner: Planner, pos: np.ndarray, rng: np.random.
     return _draw_goal(X, Y, np.flatnonzero(reach), rng)
 
 
+def bush_goal(world, planner: Planner, pos: np.ndarray, rng: np.random.Generator,
+              min_distance: float = 3.0, max_distance: float = 25.0) -> np.ndarray | None:
+    """A low-bush cell the platform can enter `min_distance`-`max_distance` [m] from `pos`, drawn uniformly, or None.
+
+    Low bushes cover ~2 % of a world, so goals near the route seldom fall in one (`excursion_goal`'s reach is
+    10 m); an operator told to cross the low bushes heads for the patches further away.
+    """
+    X, Y, reach = _goal_ring(world, planner, pos, min_distance, max_distance)
+    return _draw_goal(X, Y, np.flatnonzero(reach & (world.rasters["veg_kind"] == LOW_BUSH_VEG)), rng)
+
+
 def plan_route(world, model: PlatformModel, cfg: DriveConfig, rng: np.random.Generator, length: float) -> Route:
     """A route of at least `length` [m] (if the world allows) along the main loop, biased in side and direction."""
     loop = world.terrain.trails[0]
@@ -227,7 +238,9 @@ def plan_route(world, model: PlatformModel, cfg: DriveConfig, rng: np.random.Gen
     while total < length and misses < 12:
         k = (k + direction * step) % m
         goal = None
-        if cfg.cross_country_share > 0 and rng.random() < cfg.cross_country_share:
+        if cfg.bush_goal_share > 0 and rng.random() < cfg.bush_goal_share:
+            goal = bush_goal(world, planner, pos, rng)
+        if goal is None and cfg.cross_country_share > 0 and rng.random() < cfg.cross_country_share:
             goal = cross_country_goal(world, planner, pos, rng)
         share = cfg.excursion_share if model.name == "legged" else cfg.grass_share
         if goal is None and rng.random() < share:
