@@ -292,6 +292,7 @@ def test_prepare_records_husky_drives_and_splits(tmp_path, monkeypatch):
     assert sim["config"]["drive"]["excursion_share"] == 0.8 and legged["off_trail_cost"] == 0.3  # RECORD_OVERRIDES
     drive_cfg = sim["config"]["drive"]
     assert (drive_cfg["cross_country_share"], drive_cfg["slope_share"], drive_cfg["tau_cost"]) == (0.5, 0.5, 2.0)
+    assert drive_cfg["bush_goal_share"] == 0.7
     again = prepare_nav_models(tmp_path, world_seed_train=11, sequences=2, frames=6, epochs=3, progress=False)
     assert all(s.get("skipped") for s in again["sequences"])  # recorded drives are reused
 
