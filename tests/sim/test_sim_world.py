@@ -83,6 +83,8 @@ def test_overrides_are_typed_and_checked():
         sim_config("trail", ["world.size=big"])
     with pytest.raises(ConfigError, match="preset"):
         sim_config("moon")
+    with pytest.raises(ConfigError, match=r"drive.bush_goal_share: must lie in \[0, 1\]"):
+        sim_config("hill", ["drive.bush_goal_share=1.5"])
 
 
 def test_world_npz_is_reproducible(worlds, tmp_path):
