@@ -280,6 +280,7 @@ def test_prepare_records_husky_drives_and_splits(tmp_path, monkeypatch):
     monkeypatch.setattr("gsat.baselines.lesta.train_lesta", fake_lesta)
     monkeypatch.setattr("gsat.baselines.lesta.save_lesta", lambda path, *a, **k: Path(path))
     manifest = prepare_nav_models(tmp_path, world_seed_train=11, sequences=2, frames=6, epochs=3, progress=False)
+    assert manifest["gsat_checkpoint"] == str(tmp_path / "gsat" / "last.pt")  # no best.pt written
     assert calls["gsat"] == (tmp_path / "data", ["00"], ["01"], 3)
     assert calls["lesta"] == (53, 0.2)  # 8 m x 8 m at 0.15 m, the husky preset
     assert manifest["world_seed_train"] == 11 and manifest["train_seqs"] == ["00"]
@@ -293,8 +294,11 @@ def test_prepare_records_husky_drives_and_splits(tmp_path, monkeypatch):
     drive_cfg = sim["config"]["drive"]
     assert (drive_cfg["cross_country_share"], drive_cfg["slope_share"], drive_cfg["tau_cost"]) == (0.5, 0.5, 2.0)
     assert drive_cfg["bush_goal_share"] == 0.7
+    (tmp_path / "gsat").mkdir(exist_ok=True)
+    (tmp_path / "gsat" / "best.pt").write_bytes(b"")
     again = prepare_nav_models(tmp_path, world_seed_train=11, sequences=2, frames=6, epochs=3, progress=False)
     assert all(s.get("skipped") for s in again["sequences"])  # recorded drives are reused
+    assert again["gsat_checkpoint"] == str(tmp_path / "gsat" / "best.pt")  # the validated epoch when there is one
 
 
 def test_cli_prepare_trains_the_models_then_runs_or_stops(tmp_path, monkeypatch, capsys):

@@ -14,7 +14,8 @@ Protocol
   slopes); sequences split 80/20 into train/val; GSAT (`gsat.train.train`, `epochs`) and
   LeSTA (`train_lesta`, the husky preset, on the train split's cached samples at 8 m x 8 m / 0.15 m);
   DEM-Trav uses the Husky thresholds (step 0.3 m, roughness 0.1 m, slope 1.0 rad). GSAT's checkpoint is
-  the last epoch's (`best.pt` is selected by F1 against semantic labels, which call every bush anomalous).
+  the run's `best.pt` (`train.select` on the validation drive; `last.pt` when there is none): in every
+  pair measured on world 1 it succeeded at least as often as `last.pt`, whose split drifts stricter.
 - Trials (`make_trials`): trial i of (seed, world seed) picks a low-bush patch (in a seeded order), a
   direction, and a start and goal 8-12 m on either side of the patch's deepest point, in the open (2 m
   from anything the Husky cannot enter: the robot starts without costmap history). The local goals are
@@ -714,7 +715,7 @@ def prepare_nav_models(
     """Record the Husky's training drives in the training world, train GSAT and LeSTA; writes out/nav_models.json.
 
     `record_overrides` (default RECORD_OVERRIDES) adjust the operator of the recordings. Layout:
-    out/data/<NN>/ (recorded sequences), out/gsat/ (GSAT run: last.pt, cache/), out/lesta.pt.
+    out/data/<NN>/ (recorded sequences), out/gsat/ (GSAT run: best.pt, last.pt, cache/), out/lesta.pt.
     Sequences already recorded with the same arguments are kept.
     """
     import yaml
@@ -775,7 +776,7 @@ def prepare_nav_models(
         "val_seqs": val_seqs,
         "epochs": int(epochs),
         "seed": int(seed),
-        "gsat_checkpoint": str(out / "gsat" / "last.pt"),
+        "gsat_checkpoint": str(out / "gsat" / ("best.pt" if (out / "gsat" / "best.pt").is_file() else "last.pt")),
         "gsat_summary": {k: summary.get(k) for k in ("epochs", "completed", "best")},
         "lesta_checkpoint": str(lesta_path),
         "lesta_stop_reason": history.get("stop_reason"),
