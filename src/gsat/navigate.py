@@ -94,7 +94,8 @@ MANIFEST = "nav_models.json"
 # shy away from hard ground less (tau_cost 2 instead of 8): without them the five drives climbed a median
 # 3-11 deg (90th percentile 10-19 deg) while the test routes cross a median 15 deg (90th percentile 24 deg).
 # 70 % of the goals lie in low bushes up to 25 m away (`drive.bush_goal_share`): the other goals put the
-# Husky in low bushes in 6 % of the training frames, these in 14 %.
+# Husky in low bushes in 6 % of the training frames, these in 14 %. GSAT with loss.split_scale=1.45 then reaches
+# 4-8 of world 1's 10 trials over five seeds (mean 6.2; before 4-5).
 RECORD_OVERRIDES = {"drive.excursion_share": 0.8, "platform.off_trail_cost": 0.3, "drive.bush_goal_share": 0.7,
                     "drive.cross_country_share": 0.5, "drive.slope_share": 0.5, "drive.tau_cost": 2.0}
 ROUTES = ("straight", "planned")  # how a trial's local goals are laid (TrialParams.route)
