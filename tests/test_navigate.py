@@ -202,6 +202,7 @@ def test_short_dem_trav_mission_runs_and_is_deterministic():
     b = navigate("dem-trav", **kwargs)
     c = navigate("dem-trav", **kwargs, correct="missed")
     assert c["correct"] == "missed" and c["per_trial"][0]["collisions"] == 0
+    assert c["dem-trav_corrected_cells"] >= 0 and "dem-trav_corrected_cells" not in b
     assert "dem-trav_map_audit" in a and "| slope | 0-2.5m |" in a["audit_table"] and "audit_table" not in b
     assert a["per_trial"][0]["steps"] == 60 or a["dem-trav_success"] == 1
     for key in ("steps", "path_length_m", "collisions", "reason"):

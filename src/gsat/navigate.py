@@ -451,11 +451,10 @@ class MapCorrection:
         self.method, self.model, self.kind, self.threshold = method, model, kind, float(threshold)
         self.name = f"{getattr(method, 'name', 'method')}+{kind}"
         self.grid = grid
-        sel = np.zeros(256, bool)
-        sel[list(range(256) if correct_classes is None else correct_classes)] = True
-        self.selected = sel[classes]  # (nx, ny) bool on the world grid
+        # (nx, ny) bool on the world grid: the cells whose errors are corrected
+        self.selected = np.ones(classes.shape, bool) if correct_classes is None else np.isin(classes, correct_classes)
         self.local = local_cell_centres(grid)  # (C, 2) [m]
-        self.corrected = 0  # cells changed, over every map made
+        self.corrected = 0  # cells changed, over every map made (`{method}_corrected_cells` in the results)
 
     def predict_at(self, points: np.ndarray, pose: np.ndarray):
         """The method's local map of a levelled scan at pose (4, 4) world <- sensor, with the chosen errors fixed."""
@@ -632,6 +631,7 @@ def navigate(
     results: dict[str, list[TrialResult]] = {}
     per_trial = []
     audits: dict[str, MapAudit] = {}
+    corrections: dict[str, MapCorrection] = {}
     if audit or correct:
         from gsat.compare import terrain_classes
 
@@ -640,8 +640,8 @@ def navigate(
         for name in names:
             nav = Navigator(world, model, methods[name], params, caster, sensor)
             if correct:
-                nav.method = MapCorrection(nav.method, model, nav.local_grid, classes, correct, codes,
-                                           params.obstacle_threshold)
+                nav.method = corrections[name] = MapCorrection(nav.method, model, nav.local_grid, classes, correct,
+                                                               codes, params.obstacle_threshold)
             if audit:  # the Navigator maps through the audit
                 nav.method = audits[name] = MapAudit(nav.method, model, nav.local_grid, classes,
                                                      params.obstacle_threshold)
@@ -671,6 +671,7 @@ def navigate(
     }
     for name, s in summaries.items():
         out.update({f"{name}_{k}": v for k, v in s.items()})
+    out.update({f"{name}_corrected_cells": c.corrected for name, c in corrections.items()})
     steps = sum(r["steps"] for r in per_trial)
     out["table"] = table_iii(summaries)
     if audits:
