@@ -208,6 +208,36 @@ def test_short_dem_trav_mission_runs_and_is_deterministic():
     for key in ("steps", "path_length_m", "collisions", "reason"):
         assert a["per_trial"][0][key] == b["per_trial"][0][key]
     assert a["per_trial"][0]["path_length_m"] > 1.0
+    d = navigate("dem-trav", **kwargs, baseline_elevation="fused")  # DEM-Trav on the pose-fused elevation map
+    assert d["baseline_elevation"] == "fused" and b["baseline_elevation"] == "scan"
+    assert d["per_trial"][0]["path_length_m"] > 1.0
+    with pytest.raises(ValueError, match="baseline elevation 'mesh'"):
+        navigate("dem-trav", **kwargs, baseline_elevation="mesh")
+
+
+def test_each_mission_starts_with_a_fresh_fused_elevation_map(world60):
+    from gsat.baselines.dem_trav import dem_trav_preset
+    from gsat.compare import terrain_classes
+    from gsat.navigate import MapAudit, MapCorrection, make_method
+    from gsat.predict import DemTravPredictor, FusedElevationPredictor
+    from gsat.sim.nav import reset_method
+
+    world, model = world60
+    fused = make_method("dem-trav", model=model, elevation="fused")
+    assert isinstance(fused, FusedElevationPredictor) and isinstance(fused.inner, DemTravPredictor)
+    assert isinstance(make_method("dem-trav"), DemTravPredictor)
+    with pytest.raises(ValueError, match="platform model"):
+        make_method("dem-trav", elevation="fused")
+    classes = terrain_classes(world.npz_arrays())
+    wrapped = MapAudit(MapCorrection(fused, model, fused.grid, classes, "missed"), model, fused.grid, classes)
+    pose = np.eye(4)
+    pose[:2, 3] = model.f.grid.x_min + 30.0, model.f.grid.y_min + 30.0
+    points = np.array([[1.0, 0.0, -0.75], [1.1, 0.2, -0.7]])
+    wrapped.predict_at(points, pose)
+    assert fused.fused.scans == 1 and fused.fused.count.sum() == 2
+    reset_method(wrapped)  # what Navigator.run does at the start of every mission, through the wrappers
+    assert fused.fused.scans == 0 and fused.fused.count.sum() == 0
+    reset_method(DemTravPredictor(fused.grid, dem_trav_preset("husky")))  # stateless methods: nothing to do
 
 
 def test_evaluation_refuses_the_training_world(tmp_path):
@@ -241,6 +271,9 @@ def test_cli_reports_bad_navigation_arguments_without_a_traceback(tmp_path, caps
     with pytest.raises(SystemExit) as exc:  # argparse: the two protocols only
         main(["navigate", "--method", "blind", "--route", "global"])
     assert exc.value.code == 2 and "straight" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["navigate", "--method", "dem-trav", "--baseline-elevation", "mesh"])
+    assert exc.value.code == 2 and "fused" in capsys.readouterr().err
 
 
 def _result(success: bool, collisions: int, length: float, t: float, reason: str) -> TrialResult:

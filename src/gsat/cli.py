@@ -374,7 +374,7 @@ def cmd_navigate(args) -> int:
                           lesta_checkpoint=args.lesta_checkpoint, world_seed=args.world_seed, trials=args.trials,
                           json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set,
                           audit=args.audit, trial_params=TrialParams(route=args.route), correct=args.correct,
-                          correct_classes=args.correct_classes)
+                          correct_classes=args.correct_classes, baseline_elevation=args.baseline_elevation)
     except ValueError as exc:  # the benchmark's own argument checks (world seed, missing checkpoints)
         raise CommandError(str(exc)) from exc
     print(result.get("table") or json.dumps({k: v for k, v in result.items() if not isinstance(v, list)},
@@ -633,6 +633,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--correct-classes", metavar="CLASSES", default="all",
                    help="terrain classes --correct applies to: all, or a comma-separated list of other, road, "
                         "grass, low bush, high bush, rock, tree, slope")
+    p.add_argument("--baseline-elevation", choices=["scan", "fused"], default="scan",
+                   help="what DEM-Trav and LeSTA run on: each scan's own elevation grid (default), or an elevation "
+                        "map fused over the mission's scans, as their ROS pipelines run on elevation_mapping")
     g = p.add_argument_group("training the models first (--prepare; the protocol: hill world, 80/20 split)")
     g.add_argument("--prepare", action="store_true",
                    help="record the Husky's drives and train GSAT and LeSTA into --models (kept if already there), "

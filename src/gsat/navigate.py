@@ -72,6 +72,7 @@ from gsat.sim.nav import (
     in_collision,
     local_cell_centres,
     method_map,
+    reset_method,
     world_cells,
 )
 from gsat.sim.platform import HIGH_BUSH_VEG, LOW_BUSH_VEG, PlatformModel
@@ -98,6 +99,8 @@ MANIFEST = "nav_models.json"
 # 4-8 of world 1's 10 trials over five seeds (mean 6.2; before 4-5).
 RECORD_OVERRIDES = {"drive.excursion_share": 0.8, "platform.off_trail_cost": 0.3, "drive.bush_goal_share": 0.7,
                     "drive.cross_country_share": 0.5, "drive.slope_share": 0.5, "drive.tau_cost": 2.0}
+BASELINES = ("dem-trav", "lesta")  # the geometric baselines: they run on an elevation map
+BASELINE_ELEVATIONS = ("scan", "fused")  # which one (make_method)
 ROUTES = ("straight", "planned")  # how a trial's local goals are laid (TrialParams.route)
 PAPER = {"dem-trav": (4, 6.6), "lesta": (6, 4.6), "gsat": (10, 0.2)}  # Table III: successes / 10, collisions
 
@@ -328,9 +331,22 @@ def map_grid() -> Grid:
 
 
 def make_method(name: str, checkpoint: str | Path | None = None, lesta_checkpoint: str | Path | None = None,
-                model: PlatformModel | None = None, device: str = "cpu"):
-    """The mapping method `name` on the benchmark grid: gsat, dem-trav, lesta, truth (oracle) or blind (all free)."""
+                model: PlatformModel | None = None, device: str = "cpu", elevation: str = "scan"):
+    """The mapping method `name` on the benchmark grid: gsat, dem-trav, lesta, truth (oracle) or blind (all free).
+
+    `elevation` (BASELINE_ELEVATIONS) is what the geometric baselines run on: "scan", each scan's own
+    elevation grid, or "fused", a pose-fused elevation map over the mission's scans (`FusedElevationPredictor`,
+    as their ROS pipelines run on elevation_mapping; needs `model` for the world's extent).
+    """
+    if elevation not in BASELINE_ELEVATIONS:
+        raise ValueError(f"baseline elevation {elevation!r}: expected one of {', '.join(BASELINE_ELEVATIONS)}")
     grid = map_grid()
+    if name in BASELINES and elevation == "fused":
+        from gsat.predict import FusedElevationPredictor
+
+        if model is None:
+            raise ValueError("a baseline on the fused elevation map needs the platform model (the world's extent)")
+        return FusedElevationPredictor(make_method(name, checkpoint, lesta_checkpoint, model, device), model.f.grid)
     if name == "dem-trav":
         from gsat.baselines.dem_trav import dem_trav_preset
         from gsat.predict import DemTravPredictor
@@ -400,6 +416,10 @@ class MapAudit:
         # counts (class, band, 4): free cells, free called obstacle, blocked cells, blocked called free
         self.counts = np.zeros((len(self.class_names), len(self.bands), 4), np.int64)
 
+    def reset(self) -> None:
+        """A new mission: the wrapped method forgets what it fused (`gsat.sim.nav.reset_method`)."""
+        reset_method(self.method)
+
     def predict_at(self, points: np.ndarray, pose: np.ndarray):
         """The method's local map of a levelled scan at pose (4, 4) world <- sensor, scored on the way."""
         lm = method_map(self.method, points, pose)
@@ -455,6 +475,10 @@ class MapCorrection:
         self.selected = np.ones(classes.shape, bool) if correct_classes is None else np.isin(classes, correct_classes)
         self.local = local_cell_centres(grid)  # (C, 2) [m]
         self.corrected = 0  # cells changed, over every map made (`{method}_corrected_cells` in the results)
+
+    def reset(self) -> None:
+        """A new mission: the wrapped method forgets what it fused (`gsat.sim.nav.reset_method`)."""
+        reset_method(self.method)
 
     def predict_at(self, points: np.ndarray, pose: np.ndarray):
         """The method's local map of a levelled scan at pose (4, 4) world <- sensor, with the chosen errors fixed."""
@@ -590,6 +614,7 @@ def navigate(
     audit: bool = False,
     correct: str | None = None,
     correct_classes: str | None = None,
+    baseline_elevation: str = "scan",
 ) -> dict:
     """Run the navigation benchmark for one method or 'all' (Table III); returns (and writes) the results.
 
@@ -598,9 +623,12 @@ def navigate(
     `audit`: also score every local map against the truth (`MapAudit`): `{method}_map_audit` and
     `audit_table` in the results. `correct` ("false" | "missed"): run each method with that error taken
     from the truth on `correct_classes` (comma-separated terrain classes, default all; `MapCorrection`),
-    an oracle ablation of what the error costs in closed loop.
+    an oracle ablation of what the error costs in closed loop. `baseline_elevation` ("scan" | "fused"):
+    DEM-Trav and LeSTA on each scan's elevation grid or on the pose-fused elevation map (`make_method`).
     """
     t_start = time.perf_counter()
+    if baseline_elevation not in BASELINE_ELEVATIONS:
+        raise ValueError(f"baseline elevation {baseline_elevation!r}: expected one of {', '.join(BASELINE_ELEVATIONS)}")
     if trials < 1:
         raise ValueError(f"trials must be at least 1, got {trials}")
     if correct is not None and correct not in CORRECTIONS:
@@ -622,6 +650,10 @@ def navigate(
     model = husky_model(world)
     if "truth" in names:
         methods["truth"] = make_method("truth", model=model)
+    if baseline_elevation == "fused":  # checkpoints are read above, before the world is built
+        from gsat.predict import FusedElevationPredictor
+
+        methods = {n: FusedElevationPredictor(m, model.f.grid) if n in BASELINES else m for n, m in methods.items()}
     caster = Raycaster(world.mesh)
     sensor = sensor_model(params.lidar, params.columns)
     tp = trial_params or TrialParams()
@@ -668,6 +700,7 @@ def navigate(
         "lesta_checkpoint": None if lesta_checkpoint is None else str(lesta_checkpoint),
         "correct": correct,
         "correct_classes": correct_classes if correct else None,
+        "baseline_elevation": baseline_elevation,
     }
     for name, s in summaries.items():
         out.update({f"{name}_{k}": v for k, v in s.items()})

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gsat.baselines.elevation import elevation_grid
 from gsat.bev import Grid, PillarPoints, crop_points, pillar_points
 from gsat.mapping import LocalMap, elevation_layer
 
@@ -148,10 +149,14 @@ class DemTravPredictor:
 
     def predict(self, points: np.ndarray) -> LocalMap:
         """Layers of one levelled scan (N, >=3)."""
+        inside = points[crop_points(points, self.grid, *self.z_range)]
+        return self.predict_elevation(elevation_grid(inside, self.grid), inside)
+
+    def predict_elevation(self, elevation: np.ndarray, inside: np.ndarray) -> LocalMap:
+        """Layers from an elevation grid (nx, ny) [m] on self.grid; the cells of the points inside (N, >=3) known."""
         from gsat.baselines.dem_trav import dem_trav_predict
 
-        inside = points[crop_points(points, self.grid, *self.z_range)]
-        trav = dem_trav_predict(inside, self.grid, self.params)
+        trav = dem_trav_predict(None, self.grid, self.params, elevation=elevation)
         return _baseline_layers(self.grid, trav, inside, self.threshold)
 
 
@@ -174,11 +179,52 @@ class LestaPredictor:
 
     def predict(self, points: np.ndarray) -> LocalMap:
         """Layers of one levelled scan (N, >=3)."""
+        inside = points[crop_points(points, self.grid, *self.z_range)]
+        return self.predict_elevation(elevation_grid(inside, self.grid, self.params.z_min, self.params.z_max), inside)
+
+    def predict_elevation(self, elevation: np.ndarray, inside: np.ndarray) -> LocalMap:
+        """Layers from an elevation grid (nx, ny) [m] on self.grid; the cells of the points inside (N, >=3) known."""
         from gsat.baselines.lesta import lesta_predict
 
-        inside = points[crop_points(points, self.grid, *self.z_range)]
-        trav = lesta_predict(self.model, inside, self.grid, self.params)
+        trav = lesta_predict(self.model, None, self.grid, self.params, elevation=elevation)
         return _baseline_layers(self.grid, trav, inside, self.threshold)
+
+
+class FusedElevationPredictor:
+    """A geometric baseline (DEM-Trav or LeSTA) on a pose-fused elevation map, as their ROS pipelines run.
+
+    ETH's traversability_estimation and LeSTA compute their features on elevation_mapping's map, fused
+    over the scans, not on one scan. Each scan's highest point per cell goes into a world-fixed running
+    mean (`FusedElevationMap`, at the local grid's resolution over `extent`); the baseline then runs on
+    that map resampled on the scan's robot-centric grid, and the map keeps only the cells this scan's
+    points fall in (the others stay unknown, as for every per-scan method). `reset()` forgets the map
+    (a new mission).
+    """
+
+    def __init__(self, inner, extent: Grid, z_range: tuple[float, float] | None = None):
+        if not hasattr(inner, "predict_elevation"):
+            raise TypeError(f"{type(inner).__name__} cannot run on a fused elevation map (no predict_elevation)")
+        self.inner, self.grid, self.name = inner, inner.grid, inner.name
+        r = self.grid.resolution
+        self.z_range = z_range or getattr(inner, "z_range", (-2.0, 2.0))
+        self.map_grid = Grid(extent.x_min, extent.y_min, r, int(np.ceil(extent.nx * extent.resolution / r - 1e-9)),
+                             int(np.ceil(extent.ny * extent.resolution / r - 1e-9)))
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every fused scan."""
+        from gsat.baselines.elevation import FusedElevationMap
+
+        self.fused = FusedElevationMap(self.map_grid)
+
+    def predict_at(self, points: np.ndarray, pose: np.ndarray) -> LocalMap:
+        """Fuse a levelled scan (N, >=3) at pose (4, 4) world <- sensor; the local map of the fused elevation."""
+        from gsat.baselines.elevation import yaw_pose
+
+        level = yaw_pose(pose[0, 3], pose[1, 3], pose[2, 3], float(np.arctan2(pose[1, 0], pose[0, 0])))
+        inside = points[crop_points(points, self.grid, *self.z_range)]
+        self.fused.add_scan(inside, level)
+        return self.inner.predict_elevation(self.fused.local_elevation(self.grid, level), inside)
 
 
 class OnnxPredictor:

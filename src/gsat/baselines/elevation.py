@@ -104,6 +104,8 @@ class FusedElevationMap:
         result is what a per-scan `elevation_grid` of the levelled scan would show, but fused.
         """
         cell, inside = local_cell_lookup(local, pose, self.grid)
-        world = self.elevation.ravel()
-        out = np.where(inside, world[cell], np.nan) - pose[2, 3]
+        count = np.where(inside, self.count.ravel()[cell], 0)  # only the looked-up cells are averaged
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = (self.total.ravel()[cell] / np.maximum(count, 1)).astype(np.float32).astype(np.float64)
+        out = np.where(count > 0, mean, np.nan) - pose[2, 3]
         return out.reshape(local.shape).astype(np.float32)

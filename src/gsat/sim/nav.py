@@ -238,6 +238,12 @@ def method_map(method, points: np.ndarray, pose: np.ndarray) -> LocalMap:
     return method.predict(points)
 
 
+def reset_method(method) -> None:
+    """Start a mission: a method that keeps state over scans (a `reset()` method) forgets it; others are unchanged."""
+    if hasattr(method, "reset"):
+        method.reset()
+
+
 class TruthPredictor:
     """Oracle method for tests and upper bounds: traversability 0 on the platform's blocked cells, else 1.
 
@@ -433,6 +439,7 @@ class Navigator:
         rng_lidar = np.random.default_rng([int(trial.seed), RNG_LIDAR])
         limit = p.time_limit if p.time_limit > 0 else 30.0 + 3.0 * trial.length / dwa.v_max
         costmap = RollingCostmap(model.f.grid, p.map_length, p.map_resolution, p.fusion_p_clip, p.fusion_l_max)
+        reset_method(self.method)  # what a method fused over the last mission's scans is forgotten with its costmap
         timing = {"scan": 0.0, "map": 0.0, "plan": 0.0, "move": 0.0}
         x, y, yaw = (float(v) for v in trial.start)
         if in_collision(model, x, y, yaw, p.footprint_scale):
