@@ -223,11 +223,9 @@ def test_each_mission_starts_with_a_fresh_fused_elevation_map(world60):
     from gsat.sim.nav import reset_method
 
     world, model = world60
-    fused = make_method("dem-trav", model=model, elevation="fused")
-    assert isinstance(fused, FusedElevationPredictor) and isinstance(fused.inner, DemTravPredictor)
-    assert isinstance(make_method("dem-trav"), DemTravPredictor)
-    with pytest.raises(ValueError, match="platform model"):
-        make_method("dem-trav", elevation="fused")
+    fused = FusedElevationPredictor(make_method("dem-trav"), model.f.grid)  # what navigate builds for "fused"
+    assert fused.map_grid.resolution == fused.grid.resolution == 0.15
+    assert fused.map_grid.nx * 0.15 >= model.f.grid.nx * model.f.grid.resolution
     classes = terrain_classes(world.npz_arrays())
     wrapped = MapAudit(MapCorrection(fused, model, fused.grid, classes, "missed"), model, fused.grid, classes)
     pose = np.eye(4)

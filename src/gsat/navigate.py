@@ -100,7 +100,7 @@ MANIFEST = "nav_models.json"
 RECORD_OVERRIDES = {"drive.excursion_share": 0.8, "platform.off_trail_cost": 0.3, "drive.bush_goal_share": 0.7,
                     "drive.cross_country_share": 0.5, "drive.slope_share": 0.5, "drive.tau_cost": 2.0}
 BASELINES = ("dem-trav", "lesta")  # the geometric baselines: they run on an elevation map
-BASELINE_ELEVATIONS = ("scan", "fused")  # which one (make_method)
+BASELINE_ELEVATIONS = ("scan", "fused")  # which one (`navigate`: each scan's own, or FusedElevationPredictor)
 ROUTES = ("straight", "planned")  # how a trial's local goals are laid (TrialParams.route)
 PAPER = {"dem-trav": (4, 6.6), "lesta": (6, 4.6), "gsat": (10, 0.2)}  # Table III: successes / 10, collisions
 
@@ -331,22 +331,9 @@ def map_grid() -> Grid:
 
 
 def make_method(name: str, checkpoint: str | Path | None = None, lesta_checkpoint: str | Path | None = None,
-                model: PlatformModel | None = None, device: str = "cpu", elevation: str = "scan"):
-    """The mapping method `name` on the benchmark grid: gsat, dem-trav, lesta, truth (oracle) or blind (all free).
-
-    `elevation` (BASELINE_ELEVATIONS) is what the geometric baselines run on: "scan", each scan's own
-    elevation grid, or "fused", a pose-fused elevation map over the mission's scans (`FusedElevationPredictor`,
-    as their ROS pipelines run on elevation_mapping; needs `model` for the world's extent).
-    """
-    if elevation not in BASELINE_ELEVATIONS:
-        raise ValueError(f"baseline elevation {elevation!r}: expected one of {', '.join(BASELINE_ELEVATIONS)}")
+                model: PlatformModel | None = None, device: str = "cpu"):
+    """The mapping method `name` on the benchmark grid: gsat, dem-trav, lesta, truth (oracle) or blind (all free)."""
     grid = map_grid()
-    if name in BASELINES and elevation == "fused":
-        from gsat.predict import FusedElevationPredictor
-
-        if model is None:
-            raise ValueError("a baseline on the fused elevation map needs the platform model (the world's extent)")
-        return FusedElevationPredictor(make_method(name, checkpoint, lesta_checkpoint, model, device), model.f.grid)
     if name == "dem-trav":
         from gsat.baselines.dem_trav import dem_trav_preset
         from gsat.predict import DemTravPredictor
@@ -624,7 +611,8 @@ def navigate(
     `audit_table` in the results. `correct` ("false" | "missed"): run each method with that error taken
     from the truth on `correct_classes` (comma-separated terrain classes, default all; `MapCorrection`),
     an oracle ablation of what the error costs in closed loop. `baseline_elevation` ("scan" | "fused"):
-    DEM-Trav and LeSTA on each scan's elevation grid or on the pose-fused elevation map (`make_method`).
+    DEM-Trav and LeSTA on each scan's elevation grid or on an elevation map fused over the mission's
+    scans (`gsat.predict.FusedElevationPredictor`, as their ROS pipelines run on elevation_mapping).
     """
     t_start = time.perf_counter()
     if baseline_elevation not in BASELINE_ELEVATIONS:

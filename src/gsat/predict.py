@@ -196,9 +196,9 @@ class FusedElevationPredictor:
     ETH's traversability_estimation and LeSTA compute their features on elevation_mapping's map, fused
     over the scans, not on one scan. Each scan's highest point per cell goes into a world-fixed running
     mean (`FusedElevationMap`, at the local grid's resolution over `extent`); the baseline then runs on
-    that map resampled on the scan's robot-centric grid, and the map keeps only the cells this scan's
-    points fall in (the others stay unknown, as for every per-scan method). `reset()` forgets the map
-    (a new mission).
+    that map resampled on the scan's robot-centric grid. The local map knows only the cells this scan's
+    points fall in (the others stay unknown, as for every per-scan method). `reset()` forgets the fused
+    map (a new mission).
     """
 
     def __init__(self, inner, extent: Grid, z_range: tuple[float, float] | None = None):
