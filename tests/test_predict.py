@@ -74,3 +74,16 @@ def test_fused_predictor_needs_an_elevation_baseline():
 
     with pytest.raises(TypeError, match="fused elevation"):
         FusedElevationPredictor(BlindPredictor(LOCAL), WORLD)
+
+
+def test_fused_lesta_on_one_scan_is_lesta_on_that_scan():
+    from gsat.baselines.lesta import build_lesta_model, lesta_preset
+    from gsat.predict import LestaPredictor
+
+    params = lesta_preset("husky")
+    lesta = LestaPredictor(build_lesta_model(params).eval(), params, LOCAL)
+    scan = ledge_scan(-3.9, 3.9)
+    fused = FusedElevationPredictor(lesta, WORLD).predict_at(scan, pose_at(0.0)).traversability
+    alone = lesta.predict(scan).traversability
+    assert np.isfinite(alone).sum() > 1000
+    np.testing.assert_allclose(fused, alone, atol=1e-5, equal_nan=True)
