@@ -1,5 +1,8 @@
 """Closed-loop navigation speed: a 60 s mission (600 steps at 10 Hz) with DEM-Trav and with GSAT; JSON out.
 
+DEM-Trav runs on each scan's elevation grid (`dem-trav`) and on the pose-fused elevation map
+(`dem-trav-fused`, `gsat navigate --baseline-elevation fused`).
+
 Each step is what `gsat.navigate` runs: an OS1-64 512-column scan of the hill world, levelling, the
 method's 8 m x 8 m local map, the rolling costmap, one DWA cycle and the platform model with collision
 checks. The mission follows a long trial route with `stop_at_goal=False` and failure limits lifted, so
@@ -20,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from gsat.navigate import TrialParams, husky_model, make_method, make_trials, map_grid, nav_world, torch_threads
+from gsat.predict import FusedElevationPredictor
 from gsat.sim.lidar import Raycaster
 from gsat.sim.nav import Navigator, NavParams
 
@@ -95,6 +99,8 @@ def main() -> None:
     }
     with torch_threads(1):
         result["methods"]["dem-trav"] = bench_mission(world, model, caster, make_method("dem-trav"), trial, args.steps)
+        fused = FusedElevationPredictor(make_method("dem-trav"), model.f.grid)
+        result["methods"]["dem-trav-fused"] = bench_mission(world, model, caster, fused, trial, args.steps)
         result["methods"]["gsat"] = bench_mission(world, model, caster, gsat_method(args.checkpoint), trial,
                                                   args.steps)
     result["gsat_checkpoint"] = args.checkpoint

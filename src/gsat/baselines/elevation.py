@@ -81,7 +81,21 @@ class FusedElevationMap:
         z_level = pts @ rot[2]  # (N,) world-aligned height above the sensor [m]
         keep = (z_level >= self.z_min) & (z_level <= self.z_max)
         world = transform_points(pts[keep], pose)
-        self.add_elevation(elevation_grid(world, self.grid))
+        ix, iy, inside = self.grid.cell_index(world)
+        inside &= np.isfinite(world[:, 2])
+        ix, iy, z = ix[inside], iy[inside], world[inside, 2]
+        self.scans += 1
+        if len(z) == 0:
+            return
+        # the scan's highest point per cell on its bounding box of cells only (not the whole world grid)
+        x0, y0 = int(ix.min()), int(iy.min())
+        w, h = int(ix.max()) - x0 + 1, int(iy.max()) - y0 + 1
+        top = np.full(w * h, -np.inf)
+        np.maximum.at(top, (ix - x0) * h + (iy - y0), z)
+        top = top.reshape(w, h).astype(np.float32)  # the precision of a per-scan `elevation_grid`
+        seen = np.isfinite(top)
+        self.total[x0 : x0 + w, y0 : y0 + h][seen] += top[seen]
+        self.count[x0 : x0 + w, y0 : y0 + h][seen] += 1
 
     def add_elevation(self, elevation: np.ndarray) -> None:
         """Fuse one per-scan elevation grid (nx, ny) [m] already in this map's grid; NaN cells are ignored."""
