@@ -147,6 +147,24 @@ def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world
     text = audit_table({"truth": ta, "free": tb})
     assert "| low bush | 0-2.5m |" in text and "1.00" in text
 
+    # The anomaly layer's medians per class: the truth's is 1 - traversability (free 0, blocked 1).
+    for rows in ta.values():
+        for r in rows.values():
+            assert r["anomaly_median_free"] == (0.025 if r["free"] else None)
+            assert r["anomaly_median_blocked"] == (1.025 if r["blocked"] else None)
+
+    class Scaled:  # anomaly 0.12 on the free cells, 3.12 on the blocked ones, 12 (beyond the histogram) nowhere
+        def predict_at(self, pts, pose_):
+            lm = truth.predict_at(pts, pose_)
+            return dataclasses.replace(lm, anomaly=(3.0 * lm.anomaly + 0.12).astype(np.float32))
+
+    c = MapAudit(Scaled(), model, grid, classes)
+    c.predict_at(points, pose)
+    medians = [(r["anomaly_median_free"], r["anomaly_median_blocked"]) for rows in c.table().values()
+               for r in rows.values()]
+    assert {m for m, _ in medians} <= {0.125, None} and {m for _, m in medians} <= {3.125, None}
+    assert c.anomaly_hist.sum() == sum(r["free"] + r["blocked"] for rows in c.table().values() for r in rows.values())
+
 
 def test_map_correction_turns_wrong_maps_into_the_truth_on_the_chosen_classes(world60):
     from gsat.bev import Grid

@@ -383,7 +383,8 @@ def cmd_navigate(args) -> int:
         print(f"{name}: failures {result.get(f'{name}_reasons') or '-'}; collisions with "
               f"{result.get(f'{name}_collided_with') or '-'}")
     if "audit_table" in result:
-        print("\nLocal maps against the truth (single scans; false obstacles / missed obstacles):\n"
+        print("\nLocal maps against the truth (single scans; false obstacles / missed obstacles; median anomaly, "
+              "GSAT's d / r, of the free / blocked cells):\n"
               + result["audit_table"])
     return 0
 

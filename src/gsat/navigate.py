@@ -375,6 +375,7 @@ def torch_threads(n: int):
 
 
 AUDIT_BANDS = (2.5, 4.0)  # [m] range bands of the map audit: the blind zone near the robot, the rest of its reach
+ANOMALY_BIN, ANOMALY_BINS = 0.05, 200  # the audit's histogram of the anomaly layer: 0-10 (GSAT: d / r), the last open
 
 
 class MapAudit:
@@ -383,8 +384,9 @@ class MapAudit:
     Per terrain class of the world (`gsat.compare.terrain_classes`) and range band from the sensor
     (`AUDIT_BANDS`: 0-2.5 m, 2.5-4 m), over the cells the map knows: how many free cells (the platform's
     truth) it calls obstacles (traversability < threshold: false obstacles, which get a robot stuck) and
-    how many blocked cells it calls free (missed obstacles, which it drives into). Single scans, before
-    the rolling costmap fuses them.
+    how many blocked cells it calls free (missed obstacles, which it drives into), and the median of the
+    map's anomaly layer over each class's free and blocked cells (GSAT: d / r, where in the latent they
+    lie; the baselines: 1 - traversability). Single scans, before the rolling costmap fuses them.
     """
 
     def __init__(self, method, model: PlatformModel, grid: Grid, classes: np.ndarray, threshold: float = 0.5,
@@ -402,6 +404,8 @@ class MapAudit:
         self.band = np.digitize(np.hypot(*self.local.T), edges) - 1  # (C,) band index, len(bands) beyond
         # counts (class, band, 4): free cells, free called obstacle, blocked cells, blocked called free
         self.counts = np.zeros((len(self.class_names), len(self.bands), 4), np.int64)
+        # histogram (class, band, free | blocked, bin) of the map's anomaly layer (GSAT: d / r), for its medians
+        self.anomaly_hist = np.zeros((len(self.class_names), len(self.bands), 2, ANOMALY_BINS), np.int64)
 
     def reset(self) -> None:
         """A new mission: the wrapped method forgets what it fused (`gsat.sim.nav.reset_method`)."""
@@ -418,7 +422,21 @@ class MapAudit:
         n = self.counts.shape[0] * self.counts.shape[1]
         for j, mask in enumerate((~blocked, ~blocked & ~free_called, blocked, blocked & free_called)):
             self.counts[..., j] += np.bincount(key[mask], minlength=n).reshape(self.counts.shape[:2])
+        anomaly = lm.anomaly.ravel()[use]
+        fin = np.isfinite(anomaly)
+        bins = np.clip(np.floor(anomaly[fin] / ANOMALY_BIN), 0, ANOMALY_BINS - 1).astype(np.int64)
+        flat = (key[fin] * 2 + blocked[fin]) * ANOMALY_BINS + bins
+        self.anomaly_hist += np.bincount(flat, minlength=self.anomaly_hist.size).reshape(self.anomaly_hist.shape)
         return lm
+
+    def anomaly_median(self, class_index: int, band_index: int, blocked: bool) -> float | None:
+        """Median anomaly (GSAT: d / r) of a class's free or blocked cells in a band, to ANOMALY_BIN; None: no cells."""
+        hist = self.anomaly_hist[class_index, band_index, int(blocked)]
+        total = int(hist.sum())
+        if total == 0:
+            return None
+        k = int(np.searchsorted(np.cumsum(hist), 0.5 * total))  # the bin holding the median cell
+        return round((k + 0.5) * ANOMALY_BIN, 3)
 
     def table(self) -> dict:
         """{class: {band: {free, false_obstacle, blocked, missed}}}: cell counts and rates (None: no cells)."""
@@ -430,7 +448,9 @@ class MapAudit:
                 free, false_obs, blocked, missed = (int(v) for v in self.counts[ci, bi])
                 if free or blocked:
                     rows[label] = {"free": free, "false_obstacle": round(false_obs / free, 3) if free else None,
-                                   "blocked": blocked, "missed": round(missed / blocked, 3) if blocked else None}
+                                   "blocked": blocked, "missed": round(missed / blocked, 3) if blocked else None,
+                                   "anomaly_median_free": self.anomaly_median(ci, bi, False),
+                                   "anomaly_median_blocked": self.anomaly_median(ci, bi, True)}
             if rows:
                 out[name] = rows
         return out
@@ -501,13 +521,14 @@ def correction_classes(names: str | None) -> tuple[int, ...] | None:
 
 
 def audit_table(audits: dict[str, dict]) -> str:
-    """Markdown: per terrain class, each method's false-obstacle / missed-obstacle rates per range band."""
+    """Markdown: per terrain class and range band, each method's false / missed obstacle rates and anomaly medians."""
     names = list(audits)
     classes = [c for c in ("road", "grass", "slope", "low bush", "high bush", "rock", "tree", "other")
                if any(c in a for a in audits.values())]
     bands = sorted({b for a in audits.values() for rows in a.values() for b in rows},
                    key=lambda b: float(b.split("-")[0]))
-    head = "| class | band | " + " | ".join(f"{LABELS.get(n, n)} false obst. / missed" for n in names) + " |"
+    head = "| class | band | " + " | ".join(f"{LABELS.get(n, n)} false obst. / missed; median anomaly free / blocked"
+                                            for n in names) + " |"
     rows = [head, "|" + "---|" * (2 + len(names))]
 
     def rate(v) -> str:
@@ -518,8 +539,9 @@ def audit_table(audits: dict[str, dict]) -> str:
             cells = [audits[n].get(c, {}).get(b) for n in names]
             if all(x is None for x in cells):
                 continue
-            rows.append(f"| {c} | {b} | " + " | ".join(
-                "-" if x is None else f"{rate(x['false_obstacle'])} / {rate(x['missed'])}" for x in cells) + " |")
+            text = ["-" if x is None else f"{rate(x['false_obstacle'])} / {rate(x['missed'])}; "
+                    f"{rate(x.get('anomaly_median_free'))} / {rate(x.get('anomaly_median_blocked'))}" for x in cells]
+            rows.append(f"| {c} | {b} | " + " | ".join(text) + " |")
     return "\n".join(rows)
 
 
