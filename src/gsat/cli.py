@@ -379,6 +379,8 @@ def cmd_navigate(args) -> int:
         raise CommandError(str(exc)) from exc
     print(result.get("table") or json.dumps({k: v for k, v in result.items() if not isinstance(v, list)},
                                             indent=2, default=str))
+    if result.get("baseline_elevation") == "fused":
+        print("DEM-Trav and LeSTA ran on the elevation map fused over each mission's scans")
     for name in result.get("methods", []):
         print(f"{name}: failures {result.get(f'{name}_reasons') or '-'}; collisions with "
               f"{result.get(f'{name}_collided_with') or '-'}")
