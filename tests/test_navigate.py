@@ -100,14 +100,63 @@ def test_accept_redraws_refused_trials_and_truth_feasible_trials_succeed_for_the
 
 def test_short_truth_mission_in_a_small_world_succeeds_and_reports(tmp_path):
     out = navigate("truth", world_seed=3, trials=1, overrides=SMALL, trial_params=SHORT, json=tmp_path / "nav.json",
-                   png=tmp_path / "nav.png", progress=False)
+                   png=tmp_path / "nav.png", progress=False, trial_cache=tmp_path / "trials")
     assert out["truth_success"] == 1 and out["truth_collisions_mean"] == 0.0
+    assert not out["trials_from_cache"] and len(list((tmp_path / "trials").glob("trials-*.json"))) == 1
     assert out["truth_path_length_m"] > 6.0 and 0 < out["truth_time_s"] < 60.0
     assert "| Ground truth | 1/1 | 0.0 |" in out["table"]
     saved = json.loads((tmp_path / "nav.json").read_text())
     assert saved["world_seed"] == 3 and saved["per_trial"][0]["success"] is True
     assert saved["trial_specs"][0]["patch_area_m2"] >= SHORT.min_patch_area
     assert (tmp_path / "nav.png").stat().st_size > 10_000
+
+
+def test_trial_round_trips_through_its_dict_exactly():
+    from gsat.sim.nav import Trial
+
+    t = Trial(4, np.array([1.0 / 3.0, -2.5, 0.1]), np.array([[0.7, 1e-9], [3.0, 4.0]]), 123456789,
+              np.array([[0.0, 0.1], [0.2, 0.3]]), {"route": "straight", "truth_checked": True})
+    u = Trial.from_dict(json.loads(json.dumps(t.to_dict())))
+    np.testing.assert_array_equal(u.start, t.start)
+    np.testing.assert_array_equal(u.waypoints, t.waypoints)
+    np.testing.assert_array_equal(u.route, t.route)
+    assert (u.index, u.seed, u.info) == (t.index, t.seed, t.info)
+    with pytest.raises(ValueError, match="not a trial"):
+        Trial.from_dict({"index": 0, "start": [0.0, 1.0], "waypoints": [[1.0, 2.0]], "seed": 1})
+
+
+def test_cached_trials_are_drawn_once_then_read_and_a_damaged_cache_is_redrawn(world60, tmp_path, monkeypatch,
+                                                                               caplog):
+    import gsat.navigate as navmod
+
+    world, model = world60
+    tp = TrialParams(approach_min=5.0, approach_max=7.0, margin=6.0, truth_check=False)  # no missions: fast
+    params = NavParams()
+    first, hit = navmod.cached_trials(world, model, 2, 0, tp, params, tmp_path)
+    files = list(tmp_path.glob("trials-*.json"))
+    assert not hit and len(files) == 1
+
+    def no_draw(*args, **kwargs):
+        raise AssertionError("drawn again")
+
+    monkeypatch.setattr(navmod, "make_trials", no_draw)
+    again, hit = navmod.cached_trials(world, model, 2, 0, tp, params, tmp_path)
+    assert hit
+    for t, u in zip(first, again, strict=True):
+        np.testing.assert_array_equal(t.start, u.start)
+        np.testing.assert_array_equal(t.waypoints, u.waypoints)
+        assert (t.index, t.seed, t.info) == (u.index, u.seed, u.info)
+    for other in ({"seed": 1}, {"params": NavParams(columns=256)}, {"n": 1}):  # other inputs: another list
+        args = {"n": 2, "seed": 0, "params": params, **other}
+        with pytest.raises(AssertionError, match="drawn again"):
+            navmod.cached_trials(world, model, args["n"], args["seed"], tp, args["params"], tmp_path)
+    monkeypatch.undo()
+    files[0].write_text("{not json")  # damaged: drawn again with a warning, never trusted, then rewritten
+    with caplog.at_level("WARNING", logger="gsat.navigate"):
+        redrawn, hit = navmod.cached_trials(world, model, 2, 0, tp, params, tmp_path)
+    assert not hit and "trial cache not used" in caplog.text
+    assert [t.seed for t in redrawn] == [t.seed for t in first]
+    assert [t["seed"] for t in json.loads(files[0].read_text())["trials"]] == [t.seed for t in first]
 
 
 def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world60):

@@ -374,11 +374,14 @@ def cmd_navigate(args) -> int:
                           lesta_checkpoint=args.lesta_checkpoint, world_seed=args.world_seed, trials=args.trials,
                           json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set,
                           audit=args.audit, trial_params=TrialParams(route=args.route), correct=args.correct,
-                          correct_classes=args.correct_classes, baseline_elevation=args.baseline_elevation)
+                          correct_classes=args.correct_classes, baseline_elevation=args.baseline_elevation,
+                          trial_cache=args.trial_cache)
     except ValueError as exc:  # the benchmark's own argument checks (world seed, missing checkpoints)
         raise CommandError(str(exc)) from exc
     print(result.get("table") or json.dumps({k: v for k, v in result.items() if not isinstance(v, list)},
                                             indent=2, default=str))
+    if result.get("trial_cache"):
+        print(f"trials {'read from' if result['trials_from_cache'] else 'drawn and cached in'} {result['trial_cache']}")
     if result.get("baseline_elevation") == "fused":
         print("DEM-Trav and LeSTA ran on the elevation map fused over each mission's scans")
     for name in result.get("methods", []):
@@ -639,6 +642,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline-elevation", choices=["scan", "fused"], default="scan",
                    help="what DEM-Trav and LeSTA run on: each scan's own elevation grid (default), or an elevation "
                         "map fused over the mission's scans, as their ROS pipelines run on elevation_mapping")
+    p.add_argument("--trial-cache", metavar="DIR",
+                   help="reuse the trials an earlier run drew for the same world, seeds and parameters from DIR "
+                        "(drawing them runs a truth mission per candidate, minutes); default: MODELS/trials with "
+                        "--models, none without; '' for none")
     g = p.add_argument_group("training the models first (--prepare; the protocol: hill world, 80/20 split)")
     g.add_argument("--prepare", action="store_true",
                    help="record the Husky's drives and train GSAT and LeSTA into --models (kept if already there), "

@@ -29,7 +29,8 @@ Protocol
   the map, not DWA. `route = "planned"` lays the local goals 3 m apart along the truth's shortest path
   instead (the protocol before 2026-12-14): that leaks the truth, and the `blind` method (every observed
   cell free) then succeeds in 9 of 10 trials on world 1. Each trial has its own noise seed; the same
-  (seed, world seed, index) always gives the same trial.
+  (seed, world seed, index) always gives the same trial. `cached_trials` keeps a drawn list on disk under
+  a key of everything it depends on, so that later runs skip the truth missions of the draw.
 - Missions (`gsat.sim.nav`): 10 Hz scan -> the method's 8 m x 8 m local map at 0.15 m -> rolling
   costmap (threshold 0.5, unknown free) -> DWA towards the next local goal -> platform model; collisions
   against the truth, recovery, failure when recovery fails (see gsat.sim.nav).
@@ -319,6 +320,67 @@ def truth_feasible(world, model: PlatformModel, params: NavParams | None = None,
         return bool(res.success and res.collisions == 0)
 
     return accept
+
+
+TRIAL_CACHE_FORMAT = 1  # bump when what a cached trial means changes
+
+
+def trial_cache_key(world, model: PlatformModel, n: int, seed: int, tp: TrialParams, params: NavParams) -> str:
+    """SHA-256 of everything a drawn trial list depends on: the world, the platform, the seeds and the parameters.
+
+    The simulator's code is covered only through the world's digest and gsat's version: after changing the
+    missions' dynamics in a working copy, clear the cache (or the truth check's verdicts may be stale).
+    """
+    import hashlib
+
+    from gsat import __version__
+
+    key = {"format": TRIAL_CACHE_FORMAT, "gsat": __version__, "world": world.digest(), "world_seed": int(world.seed),
+           "platform": dataclasses.asdict(model.cfg), "trials": int(n), "seed": int(seed),
+           "trial_params": dataclasses.asdict(tp), "nav_params": dataclasses.asdict(params)}
+    return hashlib.sha256(jsonlib.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def read_trial_cache(path: Path, key: str) -> list[Trial] | None:
+    """The trials cached at `path` under `key`; None (with a warning) when the file is missing, unreadable or stale."""
+    if not path.is_file():
+        return None
+    try:
+        doc = jsonlib.loads(path.read_text())
+        if doc.get("key") != key:
+            raise ValueError("drawn for other parameters")
+        return [Trial.from_dict(t) for t in doc["trials"]]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        log.warning("%s: trial cache not used (%s); drawing the trials again", path, exc)
+        return None
+
+
+def cached_trials(world, model: PlatformModel, n: int, seed: int, tp: TrialParams, params: NavParams,
+                  cache_dir: str | Path | None, caster: Raycaster | None = None,
+                  sensor=None) -> tuple[list[Trial], bool]:
+    """The benchmark's trials (`make_trials`, truth-checked when `tp.truth_check`) and whether they came from the cache.
+
+    With `cache_dir` the list is read from `cache_dir/trials-<key>.json` when an earlier run drew it for the
+    same world, platform, seeds and parameters (`trial_cache_key`), and written there (atomically) otherwise:
+    drawing costs a truth mission per candidate (minutes), reading it milliseconds, and the trials are the same.
+    """
+    path = None
+    if cache_dir is not None:
+        key = trial_cache_key(world, model, n, seed, tp, params)
+        path = Path(cache_dir) / f"trials-{key[:16]}.json"
+        trials = read_trial_cache(path, key)
+        if trials is not None:
+            return trials, True
+    with torch_threads(1):
+        accept = truth_feasible(world, model, params, caster, sensor) if tp.truth_check else None
+        trials = make_trials(world, model, n, seed, tp, accept)
+    if path is not None:
+        from gsat.data.kitti import atomic_write_text
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        doc = {"key": key, "world_seed": int(world.seed), "seed": int(seed), "trials": [t.to_dict() for t in trials]}
+        atomic_write_text(path, jsonlib.dumps(doc, indent=1) + "\n")
+    return trials, False
 
 
 # ----------------------------------------------------------------------------- methods and runs
@@ -624,6 +686,7 @@ def navigate(
     correct: str | None = None,
     correct_classes: str | None = None,
     baseline_elevation: str = "scan",
+    trial_cache: str | Path | None = None,
 ) -> dict:
     """Run the navigation benchmark for one method or 'all' (Table III); returns (and writes) the results.
 
@@ -635,6 +698,8 @@ def navigate(
     an oracle ablation of what the error costs in closed loop. `baseline_elevation` ("scan" | "fused"):
     DEM-Trav and LeSTA on each scan's elevation grid or on an elevation map fused over the mission's
     scans (`gsat.predict.FusedElevationPredictor`, as their ROS pipelines run on elevation_mapping).
+    `trial_cache`: folder of drawn trial lists (`cached_trials`; default `models`/trials with `models`, none
+    without; "" for none).
     """
     t_start = time.perf_counter()
     if baseline_elevation not in BASELINE_ELEVATIONS:
@@ -667,9 +732,9 @@ def navigate(
     caster = Raycaster(world.mesh)
     sensor = sensor_model(params.lidar, params.columns)
     tp = trial_params or TrialParams()
-    with torch_threads(1):
-        accept = truth_feasible(world, model, params, caster, sensor) if tp.truth_check else None
-        trial_list = make_trials(world, model, trials, seed, tp, accept)
+    if trial_cache is None and models is not None:
+        trial_cache = Path(models) / "trials"
+    trial_list, from_cache = cached_trials(world, model, trials, seed, tp, params, trial_cache or None, caster, sensor)
     results: dict[str, list[TrialResult]] = {}
     per_trial = []
     audits: dict[str, MapAudit] = {}
@@ -711,6 +776,8 @@ def navigate(
         "correct": correct,
         "correct_classes": correct_classes if correct else None,
         "baseline_elevation": baseline_elevation,
+        "trial_cache": str(trial_cache) if trial_cache else None,
+        "trials_from_cache": bool(from_cache),
     }
     for name, s in summaries.items():
         out.update({f"{name}_{k}": v for k, v in s.items()})

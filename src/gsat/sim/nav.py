@@ -116,6 +116,26 @@ class Trial:
         pts = np.vstack([self.start[None, :2], self.waypoints])
         return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
 
+    def to_dict(self) -> dict:
+        """JSON-ready fields (floats as Python floats, which JSON round-trips exactly)."""
+        return {"index": int(self.index), "start": np.asarray(self.start, float).tolist(),
+                "waypoints": np.asarray(self.waypoints, float).tolist(), "seed": int(self.seed),
+                "route": None if self.route is None else np.asarray(self.route, float).tolist(), "info": self.info}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Trial:
+        """The trial of `to_dict`'s output; ValueError when a field is missing or has the wrong shape."""
+        try:
+            start = np.asarray(d["start"], dtype=float)
+            waypoints = np.asarray(d["waypoints"], dtype=float).reshape(-1, 2)
+            route = None if d.get("route") is None else np.asarray(d["route"], dtype=float).reshape(-1, 2)
+            trial = cls(int(d["index"]), start, waypoints, int(d["seed"]), route, dict(d.get("info") or {}))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"not a trial: {exc}") from exc
+        if start.shape != (3,) or len(waypoints) == 0:
+            raise ValueError(f"not a trial: start {start.shape}, {len(waypoints)} waypoints")
+        return trial
+
 
 @dataclass
 class TrialResult:
