@@ -157,6 +157,11 @@ def test_cached_trials_are_drawn_once_then_read_and_a_damaged_cache_is_redrawn(w
     assert not hit and "trial cache not used" in caplog.text
     assert [t.seed for t in redrawn] == [t.seed for t in first]
     assert [t["seed"] for t in json.loads(files[0].read_text())["trials"]] == [t.seed for t in first]
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with caplog.at_level("WARNING", logger="gsat.navigate"):  # an unwritable cache folder: drawn, not cached
+        drawn, hit = navmod.cached_trials(world, model, 2, 0, tp, params, blocker / "trials")
+    assert not hit and [t.seed for t in drawn] == [t.seed for t in first] and "trials not cached" in caplog.text
 
 
 def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world60):

@@ -377,9 +377,12 @@ def cached_trials(world, model: PlatformModel, n: int, seed: int, tp: TrialParam
     if path is not None:
         from gsat.data.kitti import atomic_write_text
 
-        path.parent.mkdir(parents=True, exist_ok=True)
         doc = {"key": key, "world_seed": int(world.seed), "seed": int(seed), "trials": [t.to_dict() for t in trials]}
-        atomic_write_text(path, jsonlib.dumps(doc, indent=1) + "\n")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(path, jsonlib.dumps(doc, indent=1) + "\n")
+        except OSError as exc:  # a read-only models folder must not cost the drawn trials
+            log.warning("%s: trials not cached (%s)", path, exc)
     return trials, False
 
 
