@@ -41,7 +41,8 @@ def draw_navigation(world, model, trials, results: dict, path: str | Path, title
     cols = min(5, n)
     rows = int(np.ceil(n / cols))
     width = max(4.2 * cols, 9.0)
-    fig, axes = plt.subplots(rows, cols, figsize=(width, 4.2 * rows + 1.2), squeeze=False)
+    height = 4.7 * rows + 1.2  # square panels 4.2 in wide, their titles and ticks, an inch for the legend
+    fig, axes = plt.subplots(rows, cols, figsize=(width, height), squeeze=False)
     for ax in axes.ravel()[n:]:
         ax.axis("off")
     for k, trial in enumerate(trials):
@@ -83,7 +84,7 @@ def draw_navigation(world, model, trials, results: dict, path: str | Path, title
         Patch(color=LOW_TINT, label="low bushes (traversable)"),
         Patch(color=BLOCKED_TINT, label="not traversable (truth)"),
     ]
-    top = 1.0 - 1.0 / (4.2 * rows + 1.2)  # an inch for the title and the legend
+    top = 1.0 - 1.0 / height  # an inch for the title and the legend
     fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, top + 0.5 * (1 - top)),
                ncol=int(np.ceil(len(handles) / 2)), fontsize=8, frameon=False)
     if title:
