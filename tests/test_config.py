@@ -33,6 +33,19 @@ def test_int_accepted_for_float_but_not_reverse():
         apply_overrides(Config(), ["train.epochs=1.5"])
 
 
+def test_exponents_without_a_dot_are_numbers_in_float_fields(tmp_path):
+    # PyYAML (YAML 1.1) reads 1e-5 as the string '1e-5'; a float field takes it as the number it means
+    cfg = apply_overrides(Config(), ["train.weight_decay=1e-5", "loss.zeta=2E-7", "train.lr=+5e-4"])
+    assert (cfg.train.weight_decay, cfg.loss.zeta, cfg.train.lr) == (1e-5, 2e-7, 5e-4)
+    path = tmp_path / "c.yaml"
+    path.write_text("train:\n  weight_decay: 1e-5\n")
+    assert load_config(path).train.weight_decay == 1e-5
+    with pytest.raises(ConfigError, match="expected a number"):
+        apply_overrides(Config(), ["train.lr=1e"])
+    with pytest.raises(ConfigError, match="expected an integer"):  # integer fields stay integers
+        apply_overrides(Config(), ["train.epochs=1e2"])
+
+
 @pytest.mark.parametrize(
     "override, message",
     [

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -199,6 +200,10 @@ def _field_types(cls: type) -> dict[str, Any]:
     return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
 
 
+# YAML 1.1 (PyYAML) reads exponents without a dot ("1e-5") as strings; a float field takes them as numbers
+_EXPONENT_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
 def _coerce(value: Any, kind: Any, where: str) -> Any:
     """Check `value` against the annotated type `kind`; ints are accepted for floats."""
     origin = typing.get_origin(kind)
@@ -227,6 +232,8 @@ def _coerce(value: Any, kind: Any, where: str) -> Any:
         raise ConfigError(f"{where}: expected true/false, got {type(value).__name__} {value!r}")
     if kind is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str) and _EXPONENT_NUMBER.fullmatch(value.strip()):
             return float(value)
         raise ConfigError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
     if kind is int:
