@@ -15,16 +15,21 @@ import numpy as np
 from gsat.bev import Grid
 
 
+def cell_maxima(cells: np.ndarray, z: np.ndarray, n: int) -> np.ndarray:
+    """Highest z (n,) float32 [m] per flat cell index of points in cells (K,) with heights z (K,); NaN where none."""
+    flat = np.full(n, -np.inf)
+    np.maximum.at(flat, cells, z)
+    flat[np.isneginf(flat)] = np.nan
+    return flat.astype(np.float32)
+
+
 def elevation_grid(points: np.ndarray, grid: Grid, z_min: float = -np.inf, z_max: float = np.inf) -> np.ndarray:
     """Highest z [m] per cell (nx, ny) float32 of points (N, >=3) with z in [z_min, z_max]; NaN where empty."""
     pts = np.asarray(points)
     z = pts[:, 2].astype(np.float64)
     ix, iy, inside = grid.cell_index(pts)
     keep = inside & (z >= z_min) & (z <= z_max) & np.isfinite(z)
-    flat = np.full(grid.nx * grid.ny, -np.inf)
-    np.maximum.at(flat, ix[keep] * grid.ny + iy[keep], z[keep])
-    flat[np.isneginf(flat)] = np.nan
-    return flat.reshape(grid.nx, grid.ny).astype(np.float32)
+    return cell_maxima(ix[keep] * grid.ny + iy[keep], z[keep], grid.nx * grid.ny).reshape(grid.nx, grid.ny)
 
 
 def transform_points(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -84,24 +89,21 @@ class FusedElevationMap:
         ix, iy, inside = self.grid.cell_index(world)
         inside &= np.isfinite(world[:, 2])
         ix, iy, z = ix[inside], iy[inside], world[inside, 2]
-        self.scans += 1
         if len(z) == 0:
+            self.scans += 1
             return
         # the scan's highest point per cell on its bounding box of cells only (not the whole world grid)
         x0, y0 = int(ix.min()), int(iy.min())
         w, h = int(ix.max()) - x0 + 1, int(iy.max()) - y0 + 1
-        top = np.full(w * h, -np.inf)
-        np.maximum.at(top, (ix - x0) * h + (iy - y0), z)
-        top = top.reshape(w, h).astype(np.float32)  # the precision of a per-scan `elevation_grid`
-        seen = np.isfinite(top)
-        self.total[x0 : x0 + w, y0 : y0 + h][seen] += top[seen]
-        self.count[x0 : x0 + w, y0 : y0 + h][seen] += 1
+        self.add_elevation(cell_maxima((ix - x0) * h + (iy - y0), z, w * h).reshape(w, h), at=(x0, y0))
 
-    def add_elevation(self, elevation: np.ndarray) -> None:
-        """Fuse one per-scan elevation grid (nx, ny) [m] already in this map's grid; NaN cells are ignored."""
+    def add_elevation(self, elevation: np.ndarray, at: tuple[int, int] = (0, 0)) -> None:
+        """Fuse one per-scan elevation grid (w, h) [m] of this map's cells from cell `at` on; NaN cells are ignored."""
+        x0, y0 = at
+        w, h = elevation.shape
         seen = np.isfinite(elevation)
-        self.total[seen] += elevation[seen]
-        self.count[seen] += 1
+        self.total[x0 : x0 + w, y0 : y0 + h][seen] += elevation[seen]
+        self.count[x0 : x0 + w, y0 : y0 + h][seen] += 1
         self.scans += 1
 
     @property
