@@ -8,7 +8,8 @@ method's 8 m x 8 m local map, the rolling costmap, one DWA cycle and the platfor
 checks. The mission follows a long trial route with `stop_at_goal=False` and failure limits lifted, so
 that it lasts the full 600 steps. Target: at least 5x faster than real time (600 steps in <= 12 s).
 Without --checkpoint GSAT runs an untrained network of the same architecture (same cost per step).
-Wall times include waiting for the CPU on a shared host; the CPU times (process_time) do not.
+Wall times include waiting for the CPU on a shared host; the CPU times (process_time) do not, but they
+add up the scan's ray-casting threads (`Raycaster`, up to 4), so they can exceed the wall times.
 """
 
 from __future__ import annotations

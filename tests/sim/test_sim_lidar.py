@@ -101,6 +101,33 @@ def test_scan_is_seeded(world):
     np.testing.assert_array_equal(a.labels, b.labels)
 
 
+def test_scan_does_not_depend_on_the_cast_threads(world):
+    w, one = world
+    s = sensor_model("os1-64", 1024)
+    pose = _sensor_pose(w, 200)
+    a = simulate_scan(Raycaster(w.mesh, threads=1), s, pose, None, LidarConfig(), np.random.default_rng(3))
+    for threads in (2, 3):
+        caster = Raycaster(w.mesh, threads=threads)
+        assert caster.threads == threads
+        b = simulate_scan(caster, s, pose, None, LidarConfig(), np.random.default_rng(3))
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.labels, b.labels)
+    rng = np.random.default_rng(0)
+    org = np.repeat(pose[:3, 3][None], 9001, axis=0) - one.origin  # an odd count: unequal shares
+    dirs = rng.normal(size=(9001, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    reach = np.full(9001, 30.0, np.float32)
+    t1, f1, c1 = Raycaster(w.mesh, threads=1).hit_with_cos(org, dirs, reach)
+    t3, f3, c3 = Raycaster(w.mesh, threads=3).hit_with_cos(org, dirs, reach)
+    np.testing.assert_array_equal(t1, t3)
+    np.testing.assert_array_equal(f1, f3)
+    np.testing.assert_array_equal(c1, c3)
+    np.testing.assert_array_equal(reach, 30.0)  # the caller's distances are not overwritten
+    assert np.isfinite(t1).any() and (f1 >= 0).any()
+    with pytest.raises(ValueError, match="threads"):
+        Raycaster(w.mesh, threads=0)
+
+
 def _mesh(parts: list[tuple[np.ndarray, np.ndarray, int, float, float]]) -> WorldMesh:
     """WorldMesh from (vertices, faces, class, density, layer) parts."""
     verts, faces, cls, dens, layer, base = [], [], [], [], [], 0

@@ -17,6 +17,8 @@ the ground under the grass, also labelled grass).
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -30,6 +32,16 @@ from gsat.sim.world import WorldMesh
 
 PUDDLE = 31
 EPS = 1e-3  # [m] re-cast rays start this far beyond their last hit
+MIN_RAYS_PER_THREAD = 4096  # smaller batches are cast in the calling thread (a hand-off costs ~50 us)
+
+
+def cast_threads() -> int:
+    """Default ray-casting threads: the CPUs this process may use, at most 4."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
 
 # Beam tables of the Ouster OS1-64 gen 1 of RELLIS-3D, measured from the real scan 000104.bin
 # (elevation and azimuth offset per beam, top beam first) [deg].
@@ -240,10 +252,20 @@ def sensor_model(name: str = "os1-64", columns: int = 1024) -> SensorModel:
 
 
 class Raycaster:
-    """Embree scene of a world mesh (built once) answering first-hit queries for ray batches."""
+    """Embree scene of a world mesh (built once) answering first-hit queries for ray batches.
 
-    def __init__(self, mesh: WorldMesh):
+    threads: large batches are split into that many contiguous chunks cast at once (Embree runs without
+    the GIL); each ray's result does not depend on the split, so scans are identical for any count.
+    None: `cast_threads()`.
+    """
+
+    def __init__(self, mesh: WorldMesh, threads: int | None = None):
         self.mesh = mesh
+        self.threads = cast_threads() if threads is None else int(threads)
+        if self.threads < 1:
+            raise ValueError(f"Raycaster threads must be at least 1, got {threads}")
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_pid = -1
         v = mesh.vertices.astype(np.float64)
         self.origin = np.floor(v.min(axis=0))  # shift to keep float32 precision near the data
         self.scene = rtcore_scene.EmbreeScene()
@@ -266,13 +288,39 @@ class Raycaster:
         self, origins: np.ndarray, dirs: np.ndarray, max_dist: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """t (N,), face (N,) and the signed cosine (N,) between ray and face normal (< 0: front face)."""
-        if len(origins) == 0:
+        n = len(origins)
+        if n == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64), np.zeros(0, np.float32)
+        k = min(self.threads, n // MIN_RAYS_PER_THREAD)
+        if k < 2:
+            return self._cast(origins, dirs, max_dist)
+        # Ray i goes to thread i % k: neighbouring rays cost alike, so the threads finish together
+        # (contiguous halves of a scan can differ twofold: open sky on one side, a slope on the other).
+        pool = self._executor()
+        futures = [pool.submit(self._cast, origins[i::k], dirs[i::k], max_dist[i::k]) for i in range(1, k)]
+        t = np.empty(n, np.float32)
+        face = np.empty(n, np.int64)
+        cos = np.empty(n, np.float32)
+        t[::k], face[::k], cos[::k] = self._cast(origins[::k], dirs[::k], max_dist[::k])  # share 0 here
+        for i, f in enumerate(futures, start=1):
+            t[i::k], face[i::k], cos[i::k] = f.result()
+        return t, face, cos
+
+    def _executor(self) -> ThreadPoolExecutor:
+        """The caster's thread pool, made anew in a forked child (a pool's threads do not survive a fork)."""
+        if self._pool is None or self._pool_pid != os.getpid():
+            self._pool = ThreadPoolExecutor(self.threads - 1, thread_name_prefix="raycast")
+            self._pool_pid = os.getpid()
+        return self._pool
+
+    def _cast(self, origins: np.ndarray, dirs: np.ndarray, max_dist: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`hit_with_cos` in the calling thread."""
         d = np.ascontiguousarray(dirs, dtype=np.float32)
         res = self.scene.run(
             np.ascontiguousarray(origins, dtype=np.float32),
             d,
-            dists=np.ascontiguousarray(max_dist, dtype=np.float32),
+            dists=np.array(max_dist, dtype=np.float32),  # a copy: Embree writes the hit distances into it
             output=1,
         )
         face = res["primID"].astype(np.int64)
