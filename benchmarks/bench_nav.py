@@ -38,6 +38,7 @@ def gsat_method(checkpoint: str | None):
     import torch
 
     from gsat.config import Config
+    from gsat.export import fused_predictor
     from gsat.model import build_model
     from gsat.predict import GSATPredictor
 
@@ -45,7 +46,7 @@ def gsat_method(checkpoint: str | None):
     torch.manual_seed(0)
     cfg = Config()
     net = build_model(cfg.model, grid.nx, grid.ny)
-    return GSATPredictor(net, torch.zeros(cfg.model.latent_dim), 1.0, grid)
+    return fused_predictor(GSATPredictor(net, torch.zeros(cfg.model.latent_dim), 1.0, grid))  # as make_method
 
 
 def bench_mission(world, model, caster, method, trial, steps: int) -> dict:

@@ -12,6 +12,7 @@ from gsat.bev import Grid, pillarize
 from gsat.config import Config, config_to_dict
 from gsat.export import (
     OUTPUT_NAMES,
+    FusedGSATNet,
     export_onnx,
     export_predictor_onnx,
     fuse_for_inference,
@@ -268,3 +269,14 @@ def test_predictor_layers_come_from_the_pillars(tmp_path, monkeypatch):
     assert np.isnan(empty.traversability).all() and not empty.observed.any()
     one = pred.predict(np.array([[0.01, 0.02, -1.0, 0.5]], np.float32))
     assert one.observed.sum() == 1 and np.isfinite(one.traversability).sum() == 1
+
+
+def test_the_navigation_benchmark_maps_with_the_folded_network(tmp_path):
+    from gsat.navigate import make_method, map_grid
+
+    ckpt = _checkpoint(tmp_path / "last.pt", seed=3)
+    method = make_method("gsat", ckpt)
+    assert isinstance(method.net, FusedGSATNet) and method.grid == map_grid()
+    plain = GSATPredictor.from_checkpoint(ckpt, map_grid())
+    pts = synthetic_scan(seed=4, n_ground=15000, max_range=5.0, height=0.8)
+    _assert_maps_close(method.predict(pts), plain.predict(pts), atol=1e-5)
