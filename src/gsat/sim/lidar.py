@@ -32,7 +32,7 @@ from gsat.sim.world import WorldMesh
 
 PUDDLE = 31
 EPS = 1e-3  # [m] re-cast rays start this far beyond their last hit
-MIN_RAYS_PER_THREAD = 4096  # smaller batches are cast in the calling thread (a hand-off costs ~50 us)
+MIN_RAYS_PER_THREAD = 4096  # smaller batches are cast in the calling thread alone (~1 ms of rays or less)
 
 
 def cast_threads() -> int:
@@ -254,9 +254,9 @@ def sensor_model(name: str = "os1-64", columns: int = 1024) -> SensorModel:
 class Raycaster:
     """Embree scene of a world mesh (built once) answering first-hit queries for ray batches.
 
-    threads: large batches are split into that many contiguous chunks cast at once (Embree runs without
-    the GIL); each ray's result does not depend on the split, so scans are identical for any count.
-    None: `cast_threads()`.
+    threads: a large batch is split into that many interleaved shares cast at once, one of them in the
+    calling thread (Embree runs without the GIL); each ray's result does not depend on the split, so scans
+    are identical for any count. None: `cast_threads()`.
     """
 
     def __init__(self, mesh: WorldMesh, threads: int | None = None):
