@@ -38,7 +38,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler
 
-from gsat import __version__
+from gsat import __version__, usable_cores
 from gsat.batching import Batch, cell_values, collate_items
 from gsat.config import (
     Config,
@@ -136,11 +136,6 @@ def init_distributed(device_name: str) -> tuple[DistInfo, torch.device]:
             torch.cuda.set_device(device)
         dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
     return info, device
-
-
-def usable_cores() -> int:
-    """CPU cores this process may run on."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def data_workers(workers: int, device: torch.device | str | None = None) -> int:

@@ -27,6 +27,7 @@ from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 from scipy.spatial.transform import Rotation, Slerp
 
+from gsat import usable_cores
 from gsat.sim.config import LidarConfig
 from gsat.sim.world import WorldMesh
 
@@ -37,11 +38,7 @@ MIN_RAYS_PER_THREAD = 4096  # smaller batches are cast in the calling thread alo
 
 def cast_threads() -> int:
     """Default ray-casting threads: the CPUs this process may use, at most 4."""
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        n = os.cpu_count() or 1
-    return max(1, min(4, n))
+    return max(1, min(4, usable_cores()))
 
 # Beam tables of the Ouster OS1-64 gen 1 of RELLIS-3D, measured from the real scan 000104.bin
 # (elevation and azimuth offset per beam, top beam first) [deg].
