@@ -111,6 +111,20 @@ def test_short_truth_mission_in_a_small_world_succeeds_and_reports(tmp_path):
     assert (tmp_path / "nav.png").stat().st_size > 10_000
 
 
+def test_worker_processes_draw_and_run_the_same_trials_as_one_process():
+    kwargs = dict(world_seed=6, trials=2, overrides=SMALL, trial_params=dataclasses.replace(SHORT, truth_check=False),
+                  progress=False, audit=True)  # (world 3 has one such trial; truth-checked draws take 2 x 15 s)
+    one = navigate("truth", **kwargs)
+    two = navigate("truth", **kwargs, jobs=2)  # the draw and the missions in two spawned workers
+    assert two["trial_specs"] == one["trial_specs"] and len(one["trial_specs"]) == 2
+    plain = [{k: v for k, v in r.items() if not k.startswith("timing_")} for r in one["per_trial"]]
+    assert [{k: v for k, v in r.items() if not k.startswith("timing_")} for r in two["per_trial"]] == plain
+    assert two["truth_map_audit"] == one["truth_map_audit"]  # the workers' audit counts add up to one process's
+    assert sum(row["free"] for band in one["truth_map_audit"].values() for row in band.values()) > 1000
+    with pytest.raises(ValueError, match="jobs must be 0"):
+        navigate("truth", **kwargs, jobs=-1)
+
+
 def test_trial_round_trips_through_its_dict_exactly():
     from gsat.sim.nav import Trial
 

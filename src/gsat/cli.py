@@ -375,7 +375,7 @@ def cmd_navigate(args) -> int:
                           json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set,
                           audit=args.audit, trial_params=TrialParams(route=args.route), correct=args.correct,
                           correct_classes=args.correct_classes, baseline_elevation=args.baseline_elevation,
-                          trial_cache=args.trial_cache)
+                          trial_cache=args.trial_cache, jobs=args.jobs)
     except ValueError as exc:  # the benchmark's own argument checks (world seed, missing checkpoints)
         raise CommandError(str(exc)) from exc
     print(result.get("table") or json.dumps({k: v for k, v in result.items() if not isinstance(v, list)},
@@ -646,6 +646,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="reuse the trials an earlier run drew for the same world, seeds and parameters from DIR "
                         "(drawing them runs a truth mission per candidate, minutes); default: MODELS/trials with "
                         "--models, none without; '' for none")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="worker processes for the trial draw and the missions (0: one per core); the trials and "
+                        "missions are the same for any N")
     g = p.add_argument_group("training the models first (--prepare; the protocol: hill world, 80/20 split)")
     g.add_argument("--prepare", action="store_true",
                    help="record the Husky's drives and train GSAT and LeSTA into --models (kept if already there), "

@@ -60,6 +60,7 @@ import numpy as np
 from scipy import ndimage
 from tqdm import tqdm
 
+from gsat import usable_cores
 from gsat.bev import Grid
 from gsat.sim.config import husky_defaults, sim_config
 from gsat.sim.lidar import Raycaster, sensor_model
@@ -220,35 +221,45 @@ def trial_seed(seed: int, world_seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(world_seed), int(index), 9]).generate_state(1)[0])
 
 
+class TrialDraw:
+    """What drawing the trials of (world, seed) needs once (patches, route planner); `trial(i)` draws trial i.
+
+    Trial i depends only on (seed, world seed, i) and `accept`, not on the other trials, so trials can be
+    drawn in any order or in separate processes (`navigate(jobs=...)`) and come out the same.
+    """
+
+    def __init__(self, world, model: PlatformModel, seed: int = 0, params: TrialParams | None = None, accept=None):
+        self.world, self.model, self.seed, self.accept = world, model, int(seed), accept
+        self.tp = tp = params or TrialParams()
+        self.patches = bush_patches(world, model, tp.min_patch_area)
+        if not self.patches:
+            raise ValueError(f"world seed {world.seed}: no low-bush patch of {tp.min_patch_area} m^2 to cross")
+        self.planner = route_planner(world, model)
+        self.factor = max(1, int(round(tp.plan_resolution / world.grid.resolution)))
+        self.order = np.random.default_rng([self.seed, int(world.seed), 8]).permutation(len(self.patches))
+        self.low = world.rasters["veg_kind"] == LOW_BUSH_VEG
+
+    def trial(self, i: int) -> Trial:
+        """Trial i: the first patch (in the seeded order from i on) that gives a valid route `accept` takes."""
+        world, patches = self.world, self.patches
+        rng = np.random.default_rng([self.seed, int(world.seed), int(i), 7])
+        for attempt in range(len(patches)):
+            patch = patches[self.order[(i + attempt) % len(patches)]]
+            trial = _draw_trial(world, self.model, self.planner, patch, self.low, self.factor, rng, self.tp, int(i),
+                                trial_seed(self.seed, world.seed, i), self.accept)
+            if trial is not None:
+                return trial
+        raise ValueError(f"world seed {world.seed}: could not draw trial {i} (no patch gives a valid route)")
+
+
 def make_trials(world, model: PlatformModel, n: int, seed: int = 0, params: TrialParams | None = None,
                 accept=None) -> list[Trial]:
     """`n` trials in a world: routes that cross a low-bush patch and pass rigid obstacles (see the module doc).
 
     accept: an optional test `accept(trial) -> bool` (e.g. `truth_feasible`); a trial it refuses is drawn again.
     """
-    tp = params or TrialParams()
-    patches = bush_patches(world, model, tp.min_patch_area)
-    if not patches:
-        raise ValueError(f"world seed {world.seed}: no low-bush patch of {tp.min_patch_area} m^2 to cross")
-    planner = route_planner(world, model)
-    g = world.grid
-    factor = max(1, int(round(tp.plan_resolution / g.resolution)))
-    order = np.random.default_rng([int(seed), int(world.seed), 8]).permutation(len(patches))
-    low = world.rasters["veg_kind"] == LOW_BUSH_VEG
-    trials = []
-    for i in range(n):
-        rng = np.random.default_rng([int(seed), int(world.seed), i, 7])
-        trial = None
-        for attempt in range(len(patches)):
-            patch = patches[order[(i + attempt) % len(patches)]]
-            trial = _draw_trial(world, model, planner, patch, low, factor, rng, tp, i,
-                                trial_seed(seed, world.seed, i), accept)
-            if trial is not None:
-                break
-        if trial is None:
-            raise ValueError(f"world seed {world.seed}: could not draw trial {i} (no patch gives a valid route)")
-        trials.append(trial)
-    return trials
+    draw = TrialDraw(world, model, seed, params, accept)
+    return [draw.trial(i) for i in range(n)]
 
 
 def _draw_trial(world, model, planner: Planner, patch: dict, low: np.ndarray, factor: int,
@@ -357,12 +368,13 @@ def read_trial_cache(path: Path, key: str) -> list[Trial] | None:
 
 def cached_trials(world, model: PlatformModel, n: int, seed: int, tp: TrialParams, params: NavParams,
                   cache_dir: str | Path | None, caster: Raycaster | None = None,
-                  sensor=None) -> tuple[list[Trial], bool]:
+                  sensor=None, draw=None) -> tuple[list[Trial], bool]:
     """The benchmark's trials (`make_trials`, truth-checked when `tp.truth_check`) and whether they came from the cache.
 
     With `cache_dir` the list is read from `cache_dir/trials-<key>.json` when an earlier run drew it for the
     same world, platform, seeds and parameters (`trial_cache_key`), and written there (atomically) otherwise:
     drawing costs a truth mission per candidate (minutes), reading it milliseconds, and the trials are the same.
+    draw: `draw(n) -> [Trial]`, drawing them elsewhere (`navigate`'s worker processes) instead of here.
     """
     path = None
     if cache_dir is not None:
@@ -371,9 +383,12 @@ def cached_trials(world, model: PlatformModel, n: int, seed: int, tp: TrialParam
         trials = read_trial_cache(path, key)
         if trials is not None:
             return trials, True
-    with torch_threads(1):
-        accept = truth_feasible(world, model, params, caster, sensor) if tp.truth_check else None
-        trials = make_trials(world, model, n, seed, tp, accept)
+    if draw is not None:
+        trials = list(draw(n))
+    else:
+        with torch_threads(1):
+            accept = truth_feasible(world, model, params, caster, sensor) if tp.truth_check else None
+            trials = make_trials(world, model, n, seed, tp, accept)
     if path is not None:
         from gsat.data.kitti import atomic_write_text
 
@@ -671,6 +686,151 @@ def read_manifest(path: str | Path | None) -> dict:
     return {}
 
 
+@dataclass(frozen=True)
+class RunSpec:
+    """What `navigate` sets up, in a form a worker process can rebuild it from (picklable)."""
+
+    names: tuple[str, ...]  # methods, Table III order
+    world_seed: int
+    overrides: tuple[str, ...]
+    params: NavParams
+    trial_params: TrialParams
+    seed: int
+    checkpoint: str | None
+    lesta_checkpoint: str | None
+    device: str
+    baseline_elevation: str
+    audit: bool
+    correct: str | None
+    correct_codes: tuple[int, ...] | None
+    caster_threads: int | None = None  # None: `cast_threads()`
+
+
+def build_methods(spec: RunSpec) -> dict:
+    """The spec's mapping methods but the truth (which needs the world's platform model)."""
+    return {n: make_method(n, spec.checkpoint, spec.lesta_checkpoint, None, spec.device) for n in spec.names
+            if n != "truth"}
+
+
+@dataclass
+class MissionOutcome:
+    """One mission's result and what its maps added to the audit (counts, anomaly histogram) and corrections."""
+
+    result: TrialResult
+    audit: tuple[np.ndarray, np.ndarray] | None
+    corrected: int
+
+
+class NavSetup:
+    """One process's benchmark: the world, the platform, and (missions=True) the caster and a Navigator per method."""
+
+    def __init__(self, spec: RunSpec, methods: dict | None = None, missions: bool = True):
+        self.spec = spec
+        methods = build_methods(spec) if methods is None else dict(methods)
+        self.world = nav_world(spec.world_seed, list(spec.overrides))
+        self.model = model = husky_model(self.world)
+        if "truth" in spec.names:
+            methods["truth"] = make_method("truth", model=model)
+        if spec.baseline_elevation == "fused":
+            from gsat.predict import FusedElevationPredictor
+
+            methods = {n: FusedElevationPredictor(m, model.f.grid) if n in BASELINES else m for n, m in methods.items()}
+        classes = None
+        if spec.audit or spec.correct:
+            from gsat.compare import terrain_classes
+
+            classes = terrain_classes(self.world.npz_arrays())
+        self.sensor = sensor_model(spec.params.lidar, spec.params.columns)
+        self.caster = Raycaster(self.world.mesh, spec.caster_threads) if missions else None
+        self.navigators: dict[str, Navigator] = {}
+        self.audits: dict[str, MapAudit] = {}
+        self.corrections: dict[str, MapCorrection] = {}
+        self._draw: TrialDraw | None = None
+        grid = Grid.centered(spec.params.map_length, spec.params.map_length, spec.params.map_resolution)  # Navigator's
+        for name in spec.names:
+            method = methods[name]
+            if spec.correct:
+                method = self.corrections[name] = MapCorrection(method, model, grid, classes, spec.correct,
+                                                                spec.correct_codes, spec.params.obstacle_threshold)
+            if spec.audit:  # the Navigator maps through the audit
+                method = self.audits[name] = MapAudit(method, model, grid, classes, spec.params.obstacle_threshold)
+            if missions:
+                self.navigators[name] = Navigator(self.world, model, method, spec.params, self.caster, self.sensor)
+
+    def mission(self, name: str, trial: Trial) -> MissionOutcome:
+        """Run one mission of method `name`; what it added to the audit and corrections is handed over and reset."""
+        res = self.navigators[name].run(trial)
+        audit = None
+        if name in self.audits:
+            a = self.audits[name]
+            audit = (a.counts.copy(), a.anomaly_hist.copy())
+            a.counts[...] = 0
+            a.anomaly_hist[...] = 0
+        corrected = 0
+        if name in self.corrections:
+            corrected, self.corrections[name].corrected = self.corrections[name].corrected, 0
+        return MissionOutcome(res, audit, int(corrected))
+
+    def draw(self, i: int) -> Trial:
+        """Trial i of the spec's seed and trial parameters, truth-checked when they say so."""
+        if self._draw is None:
+            p = self.spec
+            accept = (truth_feasible(self.world, self.model, p.params, self.caster, self.sensor)
+                      if p.trial_params.truth_check else None)
+            self._draw = TrialDraw(self.world, self.model, p.seed, p.trial_params, accept)
+        with torch_threads(1):
+            return self._draw.trial(i)
+
+    def audit_table(self, name: str, sums: list[np.ndarray] | None) -> dict:
+        """`MapAudit.table` of method `name` over the summed (counts, anomaly histogram) of its missions."""
+        a = self.audits[name]
+        if sums is not None:
+            a.counts[...], a.anomaly_hist[...] = sums
+        return a.table()
+
+
+def mission_jobs(jobs: int, tasks: int) -> int:
+    """Worker processes for `tasks` missions: `jobs` (0: one per usable core), at most one per mission."""
+    if jobs < 0:
+        raise ValueError(f"jobs must be 0 (one per core) or more, got {jobs}")
+    return max(1, min(jobs or usable_cores(), tasks))
+
+
+_WORKER: NavSetup | None = None  # a worker process's setup (`worker_pool`)
+
+
+def _init_worker(spec: RunSpec) -> None:
+    global _WORKER
+    import torch
+
+    torch.set_num_threads(1)  # small per-scan networks run fastest single-threaded, and the workers share the CPUs
+    _WORKER = NavSetup(spec)
+
+
+def _worker_draw(i: int) -> Trial:
+    return _WORKER.draw(i)
+
+
+def _worker_mission(task: tuple[str, Trial]) -> MissionOutcome:
+    return _WORKER.mission(*task)
+
+
+@contextlib.contextmanager
+def worker_pool(spec: RunSpec, jobs: int):
+    """`jobs` spawned worker processes, each with its own `NavSetup(spec)`; pending work is cancelled on an error."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+                               initargs=(spec,))
+    try:
+        yield pool
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+
+
 def navigate(
     method: str = "gsat",
     checkpoint: str | Path | None = None,
@@ -692,6 +852,7 @@ def navigate(
     correct_classes: str | None = None,
     baseline_elevation: str = "scan",
     trial_cache: str | Path | None = None,
+    jobs: int = 1,
 ) -> dict:
     """Run the navigation benchmark for one method or 'all' (Table III); returns (and writes) the results.
 
@@ -704,7 +865,8 @@ def navigate(
     DEM-Trav and LeSTA on each scan's elevation grid or on an elevation map fused over the mission's
     scans (`gsat.predict.FusedElevationPredictor`, as their ROS pipelines run on elevation_mapping).
     `trial_cache`: folder of drawn trial lists (`cached_trials`; default `models`/trials with `models`, none
-    without; "" for none).
+    without; "" for none). `jobs`: worker processes for the truth-checked trial draw and the missions (0: one
+    per usable core); every trial and mission comes out as with 1, since each depends only on its own seeds.
     """
     t_start = time.perf_counter()
     if baseline_elevation not in BASELINE_ELEVATIONS:
@@ -724,47 +886,46 @@ def navigate(
     if train_world_seed is not None and int(train_world_seed) == int(world_seed):
         raise ValueError(f"world seed {world_seed} is the training world's seed; evaluate on another world seed")
     names = list(METHODS) if method == "all" else [method]
-    methods = {n: make_method(n, checkpoint, lesta_checkpoint, None, device) for n in names if n != "truth"}
     params = params or NavParams()
-    world = nav_world(world_seed, overrides)
-    model = husky_model(world)
-    if "truth" in names:
-        methods["truth"] = make_method("truth", model=model)
-    if baseline_elevation == "fused":  # checkpoints are read above, before the world is built
-        from gsat.predict import FusedElevationPredictor
-
-        methods = {n: FusedElevationPredictor(m, model.f.grid) if n in BASELINES else m for n, m in methods.items()}
-    caster = Raycaster(world.mesh)
-    sensor = sensor_model(params.lidar, params.columns)
     tp = trial_params or TrialParams()
+    spec = RunSpec(tuple(names), int(world_seed), tuple(overrides or ()), params, tp, int(seed),
+                   None if checkpoint is None else str(checkpoint),
+                   None if lesta_checkpoint is None else str(lesta_checkpoint), device, baseline_elevation, bool(audit),
+                   correct, codes)
+    methods = build_methods(spec)  # checkpoints are read before the world is built
     if trial_cache is None and models is not None:
         trial_cache = Path(models) / "trials"
-    trial_list, from_cache = cached_trials(world, model, trials, seed, tp, params, trial_cache or None, caster, sensor)
-    results: dict[str, list[TrialResult]] = {}
+    jobs = mission_jobs(jobs, trials * len(names))
+    if jobs > 1:  # the workers share the CPUs: each casts its rays in fewer threads
+        spec = dataclasses.replace(spec, caster_threads=max(1, usable_cores() // jobs))
+    setup = NavSetup(spec, methods, missions=jobs == 1)
+    world, model = setup.world, setup.model
+    results: dict[str, list[TrialResult]] = {name: [] for name in names}
     per_trial = []
-    audits: dict[str, MapAudit] = {}
-    corrections: dict[str, MapCorrection] = {}
-    if audit or correct:
-        from gsat.compare import terrain_classes
-
-        classes = terrain_classes(world.npz_arrays())
-    with torch_threads(1):
-        for name in names:
-            nav = Navigator(world, model, methods[name], params, caster, sensor)
-            if correct:
-                nav.method = corrections[name] = MapCorrection(nav.method, model, nav.local_grid, classes, correct,
-                                                               codes, params.obstacle_threshold)
-            if audit:  # the Navigator maps through the audit
-                nav.method = audits[name] = MapAudit(nav.method, model, nav.local_grid, classes,
-                                                     params.obstacle_threshold)
-            bar = tqdm(trial_list, desc=f"navigate {name}", unit="trial",
-                       disable=not (progress and sys.stderr.isatty()))
-            results[name] = []
-            for trial in bar:
-                res = nav.run(trial)
+    audit_sums: dict[str, list[np.ndarray]] = {}
+    corrected: Counter = Counter()
+    with contextlib.ExitStack() as stack:
+        if jobs > 1:
+            pool = stack.enter_context(worker_pool(spec, jobs))
+            draw, run = (lambda n: pool.map(_worker_draw, range(n))), (lambda tasks: pool.map(_worker_mission, tasks))
+        else:
+            draw, run = None, (lambda tasks: (setup.mission(*task) for task in tasks))
+        trial_list, from_cache = cached_trials(world, model, trials, seed, tp, params, trial_cache or None,
+                                               setup.caster, setup.sensor, draw)
+        tasks = [(name, trial) for name in names for trial in trial_list]  # method by method, as Table III
+        bar = tqdm(run(tasks), total=len(tasks), desc=f"navigate {method}", unit="mission",
+                   disable=not (progress and sys.stderr.isatty()))
+        with torch_threads(1):
+            for (name, trial), outcome in zip(tasks, bar, strict=True):
+                res = outcome.result
                 results[name].append(res)
                 per_trial.append({"method": name, "trial": trial.index, **res.summary(),
                                   **{f"timing_{k}_s": v for k, v in res.timing.items()}})
+                if outcome.audit is not None:
+                    sums = audit_sums.setdefault(name, [np.zeros_like(v) for v in outcome.audit])
+                    for total, v in zip(sums, outcome.audit, strict=True):
+                        total += v
+                corrected[name] += outcome.corrected
                 log.info("%s trial %d: %s after %.1f s, %d collisions", name, trial.index, res.reason, res.time,
                          res.collisions)
     summaries = {name: summarise(res) for name, res in results.items()}
@@ -786,11 +947,12 @@ def navigate(
     }
     for name, s in summaries.items():
         out.update({f"{name}_{k}": v for k, v in s.items()})
-    out.update({f"{name}_corrected_cells": c.corrected for name, c in corrections.items()})
+    if correct:
+        out.update({f"{name}_corrected_cells": int(corrected[name]) for name in names})
     steps = sum(r["steps"] for r in per_trial)
     out["table"] = table_iii(summaries)
-    if audits:
-        tables = {name: a.table() for name, a in audits.items()}
+    if audit:
+        tables = {name: setup.audit_table(name, audit_sums.get(name)) for name in names}
         out.update({f"{name}_map_audit": t for name, t in tables.items()})
         out["audit_table"] = audit_table(tables)
     out["sim_steps"] = int(steps)
