@@ -611,7 +611,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("navigate", help="closed-loop DWA navigation benchmark (paper Table III)",
                        epilog="example: gsat navigate --all --models nav/ --prepare --world-seed 1 --trials 10 "
-                              "--png nav.png")
+                              "--png nav.png --jobs 0")
     p.add_argument("--method", choices=["gsat", "dem-trav", "lesta", "truth", "blind"], default="gsat",
                    help="truth: the platform's ground-truth costmap, an oracle that shows what the planner and the "
                         "platform achieve with perfect maps; blind: every observed cell free, what following the "

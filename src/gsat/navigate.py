@@ -41,6 +41,8 @@ Protocol
   per terrain class and range band (`MapAudit`): free cells called obstacles, blocked cells called free;
   with `correct` (`gsat navigate --correct false|missed`) each method runs with one of the two errors taken
   from the truth (`MapCorrection`), which shows what that error alone costs in closed loop.
+- Processes: `navigate(jobs=N)` draws the trials and runs the missions in N spawned workers (`NavSetup`
+  rebuilt from a `RunSpec` in each); the results do not depend on N.
 """
 
 from __future__ import annotations
