@@ -803,8 +803,11 @@ _WORKER: NavSetup | None = None  # a worker process's setup (`worker_pool`)
 
 def _init_worker(spec: RunSpec) -> None:
     global _WORKER
+    import signal
+
     import torch
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent stops the workers
     torch.set_num_threads(1)  # small per-scan networks run fastest single-threaded, and the workers share the CPUs
     _WORKER = NavSetup(spec)
 
@@ -819,7 +822,8 @@ def _worker_mission(task: tuple[str, Trial]) -> MissionOutcome:
 
 @contextlib.contextmanager
 def worker_pool(spec: RunSpec, jobs: int):
-    """`jobs` spawned worker processes, each with its own `NavSetup(spec)`; pending work is cancelled on an error."""
+    """`jobs` spawned worker processes, each with its own `NavSetup(spec)`; on an error or Ctrl-C the pending
+    work is cancelled and the workers are stopped at once (their running missions are abandoned)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -828,7 +832,10 @@ def worker_pool(spec: RunSpec, jobs: int):
     try:
         yield pool
     except BaseException:
+        workers = list((getattr(pool, "_processes", None) or {}).values())  # 3.11 has no public terminate
         pool.shutdown(wait=False, cancel_futures=True)
+        for w in workers:
+            w.terminate()
         raise
     pool.shutdown()
 
