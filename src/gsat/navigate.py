@@ -335,6 +335,12 @@ def truth_feasible(world, model: PlatformModel, params: NavParams | None = None,
     return accept
 
 
+def benchmark_accept(world, model: PlatformModel, tp: TrialParams, params: NavParams | None = None,
+                     caster: Raycaster | None = None, sensor=None):
+    """The benchmark's trial test: `truth_feasible` with `tp.truth_check`, else None (every trial drawn is kept)."""
+    return truth_feasible(world, model, params, caster, sensor) if tp.truth_check else None
+
+
 TRIAL_CACHE_FORMAT = 1  # bump when what a cached trial means changes
 
 
@@ -371,7 +377,7 @@ def read_trial_cache(path: Path, key: str) -> list[Trial] | None:
 def cached_trials(world, model: PlatformModel, n: int, seed: int, tp: TrialParams, params: NavParams,
                   cache_dir: str | Path | None, caster: Raycaster | None = None,
                   sensor=None, draw=None) -> tuple[list[Trial], bool]:
-    """The benchmark's trials (`make_trials`, truth-checked when `tp.truth_check`) and whether they came from the cache.
+    """The benchmark's trials (`make_trials` with `benchmark_accept`) and whether they came from the cache.
 
     With `cache_dir` the list is read from `cache_dir/trials-<key>.json` when an earlier run drew it for the
     same world, platform, seeds and parameters (`trial_cache_key`), and written there (atomically) otherwise:
@@ -389,8 +395,7 @@ def cached_trials(world, model: PlatformModel, n: int, seed: int, tp: TrialParam
         trials = list(draw(n))
     else:
         with torch_threads(1):
-            accept = truth_feasible(world, model, params, caster, sensor) if tp.truth_check else None
-            trials = make_trials(world, model, n, seed, tp, accept)
+            trials = make_trials(world, model, n, seed, tp, benchmark_accept(world, model, tp, params, caster, sensor))
     if path is not None:
         from gsat.data.kitti import atomic_write_text
 
@@ -777,8 +782,7 @@ class NavSetup:
         """Trial i of the spec's seed and trial parameters, truth-checked when they say so."""
         if self._draw is None:
             p = self.spec
-            accept = (truth_feasible(self.world, self.model, p.params, self.caster, self.sensor)
-                      if p.trial_params.truth_check else None)
+            accept = benchmark_accept(self.world, self.model, p.trial_params, p.params, self.caster, self.sensor)
             self._draw = TrialDraw(self.world, self.model, p.seed, p.trial_params, accept)
         with torch_threads(1):
             return self._draw.trial(i)
