@@ -96,6 +96,8 @@ class LossConfig:
     # the training split (eq. 9): unlabeled cells with d <= split_scale * r are normal; 1 = the paper. Maps,
     # validation and evaluation keep d <= r
     split_scale: float = 1.0
+    # weight of the synthetic obstacles' own terms in eqs. 10 and 12 (augment.obstacles; beyond the paper)
+    synthetic_weight: float = 1.0
 
 
 @dataclass
@@ -126,6 +128,13 @@ class AugmentConfig:
     pitch_max_ground_slope_deg: float = 10.0  # only scans whose single ground segment is flatter
     ransac_threshold: float = 0.1  # [m] inlier distance to the ground plane
     ransac_iterations: int = 64
+    # synthetic solid obstacles cast into each training scan and labelled anomalous (beyond the paper;
+    # gsat.synthetic_obstacles): count per scan (0 = off), top height and width ranges [m]
+    obstacles: int = 0
+    obstacle_height_min: float = 0.2
+    obstacle_height_max: float = 0.5
+    obstacle_width_min: float = 0.3
+    obstacle_width_max: float = 1.0
 
 
 @dataclass
@@ -271,6 +280,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("grid.z_min must be below grid.z_max")
     if cfg.pillars.max_points < 1:
         raise ConfigError("pillars.max_points: must be at least 1")
+    if cfg.loss.synthetic_weight < 0:
+        raise ConfigError("loss.synthetic_weight: must be >= 0")
     if cfg.loss.split_scale <= 0:
         raise ConfigError("loss.split_scale: must be positive (1: the paper's split at the radius)")
     if cfg.model.backbone_convs < 0 or cfg.model.backbone_dilation < 1:

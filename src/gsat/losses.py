@@ -41,6 +41,7 @@ class LossParams:
     recon_standardize: bool = True
     unlabeled_mean: str = "per_set"
     split_scale: float = 1.0  # unlabeled cells with d <= split_scale * r are normal (eq. 9: 1)
+    synthetic_weight: float = 1.0  # of the synthetic obstacles' own terms in eqs. 10 and 12
 
     def __post_init__(self):
         if self.split_scale <= 0:
@@ -63,6 +64,7 @@ def loss_params(cfg) -> LossParams:
         recon_standardize=cfg.recon_standardize,
         unlabeled_mean=cfg.unlabeled_mean,
         split_scale=cfg.split_scale,
+        synthetic_weight=cfg.synthetic_weight,
     )
 
 
@@ -74,6 +76,7 @@ class CellSets:
     unlabeled: torch.Tensor
     normal: torch.Tensor  # pulled in with the positives
     anomalous: torch.Tensor  # pushed out, regressed to 0
+    synthetic: torch.Tensor | None = None  # cells of synthetic obstacles: pushed out and regressed to 0, own mean
 
 
 @dataclass
@@ -120,39 +123,50 @@ def cell_sets(
 ) -> CellSets:
     """Positive / unlabeled / normal / anomalous masks (N,) from G per cell (N,) and distances (N,).
 
-    The unlabeled cells split at split_scale * radius (eq. 9: at the radius itself).
+    The unlabeled cells split at split_scale * radius (eq. 9: at the radius itself). Cells of synthetic
+    obstacles (G = -2, `gsat.synthetic_obstacles`) form their own set in every mode, whatever their
+    distance: eqs. 10 and 12 treat it as a second anomalous set with its own mean.
     """
     if mode not in LOSS_MODES:
         raise ValueError(f"loss mode '{mode}' is not one of {', '.join(LOSS_MODES)}")
     positive = target >= 0.0  # G != -1 (G is -1 or a mean tau in [0, 1])
     unlabeled = ~positive if include_empty else ~positive & occupied
+    synthetic = target < -1.5  # G = -2
+    if bool(synthetic.any()):
+        unlabeled = unlabeled & ~synthetic
+    else:
+        synthetic = None  # the paper's sets (no synthetic obstacles in this batch)
     none = torch.zeros_like(positive)
     if mode == "none":
-        return CellSets(positive, unlabeled, none, none)
+        return CellSets(positive, unlabeled, none, none, synthetic)
     if mode == "all_unlabeled":
-        return CellSets(positive, unlabeled, none, unlabeled)
+        return CellSets(positive, unlabeled, none, unlabeled, synthetic)
     if radius is None:
         raise RuntimeError(f"loss mode '{mode}' needs the hypersphere radius: run the radius pass first")
     normal, anomalous = split_unlabeled(distance, unlabeled, split_scale * radius)
     if mode == "anomalous_only":
         normal = none
-    return CellSets(positive, unlabeled, normal, anomalous)
+    return CellSets(positive, unlabeled, normal, anomalous, synthetic)
 
 
 def anomaly_loss(sq_distance: torch.Tensor, sets: CellSets, zeta: float = 1e-6,
-                 unlabeled_mean: str = "per_set") -> torch.Tensor:
+                 unlabeled_mean: str = "per_set", synthetic_weight: float = 1.0) -> torch.Tensor:
     """Eq. 10: mean ||z_p - o||^2 + mean ||z_n - o||^2 + mean (||z_a - o||^2 + zeta)^-1; empty set -> 0.
+
+    Synthetic obstacle cells, when there are any, add synthetic_weight x their own mean push (beyond the paper).
 
     `unlabeled_mean="unlabeled"`: the normal and anomalous sums are divided by N_u / 2 instead (module doc).
     """
     pull_pos = masked_mean(sq_distance, sets.positive)
     push_each = 1.0 / (sq_distance + zeta)  # (N,)
+    push_synthetic = 0.0 if sets.synthetic is None else synthetic_weight * masked_mean(push_each, sets.synthetic)
     if unlabeled_mean == "per_set":
-        return pull_pos + masked_mean(sq_distance, sets.normal) + masked_mean(push_each, sets.anomalous)
+        push = masked_mean(push_each, sets.anomalous)
+        return pull_pos + masked_mean(sq_distance, sets.normal) + push + push_synthetic
     half = (0.5 * sets.unlabeled.sum().to(sq_distance.dtype)).clamp(min=0.5)  # N_u / 2 (sums are 0 when N_u = 0)
     pull_normal = (sq_distance * sets.normal.to(sq_distance.dtype)).sum() / half
     push = (push_each * sets.anomalous.to(sq_distance.dtype)).sum() / half
-    return pull_pos + pull_normal + push
+    return pull_pos + pull_normal + push + push_synthetic
 
 
 def reconstruction_target(q: torch.Tensor, standardize: bool = True, eps: float = 1e-3,
@@ -186,10 +200,16 @@ def reconstruction_loss(recon: torch.Tensor, q: torch.Tensor, positive: torch.Te
     return masked_mean(per_cell, positive if rows is None else positive[rows])
 
 
-def regression_loss(tau_pred: torch.Tensor, target: torch.Tensor, sets: CellSets) -> torch.Tensor:
-    """Eq. 12: mean (t_p - tau)^2 over positives + mean t_a^2 over anomalous cells; empty set -> 0."""
+def regression_loss(tau_pred: torch.Tensor, target: torch.Tensor, sets: CellSets,
+                    synthetic_weight: float = 1.0) -> torch.Tensor:
+    """Eq. 12: mean (t_p - tau)^2 over positives + mean t_a^2 over anomalous cells; empty set -> 0.
+
+    Synthetic obstacle cells, when there are any, add synthetic_weight x their own mean t^2 (beyond the paper).
+    """
     pos = masked_mean((tau_pred - target.clamp(min=0.0)).pow(2), sets.positive)
     anom = masked_mean(tau_pred.pow(2), sets.anomalous)
+    if sets.synthetic is not None:
+        anom = anom + synthetic_weight * masked_mean(tau_pred.pow(2), sets.synthetic)
     return pos + anom
 
 
@@ -218,9 +238,9 @@ def gsat_loss(
     sq = (latent - center.to(device=latent.device, dtype=torch.float32)).pow(2).sum(dim=1)  # (N,)
     dist = sq.detach().sqrt() if split_distance is None else split_distance.detach().float()
     sets = cell_sets(target, occupied, dist, radius, params.mode, params.include_empty, params.split_scale)
-    anom = anomaly_loss(sq, sets, params.zeta, params.unlabeled_mean)
+    anom = anomaly_loss(sq, sets, params.zeta, params.unlabeled_mean, params.synthetic_weight)
     rec = reconstruction_loss(recon, q, sets.positive, params.recon_standardize, recon_rows)
-    reg = regression_loss(tau_pred, target, sets)
+    reg = regression_loss(tau_pred, target, sets, params.synthetic_weight)
     total = params.lambda_anom * anom + params.lambda_recon * rec + params.lambda_reg * reg
     missing = torch.zeros_like(sets.positive) if recon_rows is None else sets.positive & ~recon_rows
     counts = torch.stack([sets.positive.sum(), sets.normal.sum(), sets.anomalous.sum(), sets.unlabeled.sum(),

@@ -130,3 +130,30 @@ def test_blas_threads_can_be_limited_and_restored():
     if before is None:
         pytest.skip("no OpenBLAS loaded in this process")
     assert set_blas_threads(before) == 1
+
+
+def test_synthetic_obstacles_enter_training_items_only(cache):
+    from gsat.synthetic_obstacles import SYNTHETIC_OBSTACLE
+
+    cfg = _cfg()
+    cfg.augment.flip = cfg.augment.yaw = cfg.augment.pitch = False  # obstacles alone still make training items
+    cfg.augment.obstacles = 3
+    grid = model_grid(cfg)
+    train = SampleDataset(cache, ["00"], sample_params(cfg, grid, train=True, labels=False))
+    plain = SampleDataset(cache, ["00"], sample_params(cfg, grid, train=False, labels=False))
+    assert train.params.augment is None and train.params.obstacles.count == 3 and plain.params.obstacles is None
+    item, ref = train[(0, 2)], plain[2]
+    obstacle = item.supervision == SYNTHETIC_OBSTACLE
+    assert obstacle.any() and not (ref.supervision == SYNTHETIC_OBSTACLE).any()
+    np.testing.assert_array_equal(item.supervision[~obstacle], ref.supervision[~obstacle])  # positives untouched
+    assert (ref.supervision[obstacle] == -1).all()
+    # the obstacles' cells hold points above the flat ground (1 m below the sensor); the plain item's do not
+    def top(pp):  # (nx, ny) highest z [m] per cell, NaN where empty
+        out = np.full(grid.shape, np.nan)
+        out[pp.coords[:, 0], pp.coords[:, 1]] = pp.z_max
+        return out
+
+    assert np.nanmax(top(item.pillars)[obstacle]) > -1.0 + 0.15
+    assert np.nanmean(top(item.pillars)[obstacle]) > np.nanmean(top(ref.pillars)[obstacle]) + 0.05
+    np.testing.assert_array_equal(train[(0, 2)].supervision, item.supervision)  # seeded by (seed, epoch, index)
+    assert not np.array_equal(train[(1, 2)].supervision, item.supervision)

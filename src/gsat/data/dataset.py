@@ -31,6 +31,7 @@ from gsat.data.kitti import write_sequence
 from gsat.data.ontology import Ontology
 from gsat.data.samples import INDEX_FILE, list_cached, read_index
 from gsat.supervision import SupervisionParams, supervision_grid
+from gsat.synthetic_obstacles import SYNTHETIC_OBSTACLE, ObstacleParams, add_obstacles, obstacle_params
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +55,7 @@ class SampleParams:
     footprint_length: float = 1.2  # [m]
     footprint_width: float = 1.0  # [m]
     augment: AugmentParams | None = None  # None: no augmentation (validation, hypersphere passes, evaluation)
+    obstacles: ObstacleParams | None = None  # synthetic obstacles of training samples; None: none
     labels: bool = True  # attach BEV labels (0/1/2) when the sample has semantic points
     seed: int = 0  # run seed (augmentation and pillar subsets of training samples)
 
@@ -65,11 +67,12 @@ def sample_params(cfg, grid: Grid, train: bool, labels: bool = True, seed: int |
     aug = augment_params(cfg.augment) if train else None
     if aug is not None and not (aug.flip or aug.yaw or aug.pitch):
         aug = None  # Table II "w/o augmentation": the same samples as validation, no draws
+    obstacles = obstacle_params(cfg.augment) if train else None
     return SampleParams(
         grid=grid, z_min=cfg.grid.z_min, z_max=cfg.grid.z_max, max_points=cfg.pillars.max_points,
         pillar_seed=cfg.pillars.seed, ground_radius=cfg.model.ground_radius,
         footprint_length=cfg.supervision.footprint_length, footprint_width=cfg.supervision.footprint_width,
-        augment=aug, labels=labels,
+        augment=aug, obstacles=obstacles, labels=labels,
         seed=cfg.train.seed if seed is None else int(seed),
     )
 
@@ -170,7 +173,7 @@ class SampleDataset(Dataset):
     def __getitem__(self, key: int | tuple[int, int]) -> BatchItem:
         epoch, i = key if isinstance(key, tuple) else (0, key)
         p = self.params
-        train = p.augment is not None
+        train = p.augment is not None or p.obstacles is not None
         use_cache = not train and bool(self.cached_grids[i])
         keys = ("points", "traj", "tau")
         if p.labels:
@@ -186,16 +189,20 @@ class SampleDataset(Dataset):
         points, traj = arr["points"], arr["traj"]  # (N, 4), (K, 4) levelled frame [m, rad]
         if train:
             seq = np.random.SeedSequence([p.seed, p.pillar_seed, epoch, i])
-            aug_rng, pil_rng = (np.random.default_rng(s) for s in seq.spawn(2))
-            points, traj, _ = augment(points, traj, aug_rng, p.augment, self.ground(i, points))
+            aug_rng, pil_rng, obs_rng = (np.random.default_rng(s) for s in seq.spawn(3))
+            if p.augment is not None:
+                points, traj, _ = augment(points, traj, aug_rng, p.augment, self.ground(i, points))
         else:
             pil_rng = np.random.default_rng([p.pillar_seed, i])  # the same pillars every pass
-        pillars = pillar_points(points, p.grid, p.z_min, p.z_max, p.max_points, pil_rng,
-                                p.ground_radius)  # compact: (K, 7 or 8) in a batch
         if use_cache:
             g = arr["supervision"]  # (nx, ny) float32, -1 unvisited
         else:
             g = supervision_grid(traj, arr["tau"], p.grid, p.footprint_length, p.footprint_width)
+        if train and p.obstacles is not None:
+            points, obstacle_cells = add_obstacles(points, g, p.grid, obs_rng, p.obstacles)
+            g = np.where(obstacle_cells, np.float32(SYNTHETIC_OBSTACLE), g)
+        pillars = pillar_points(points, p.grid, p.z_min, p.z_max, p.max_points, pil_rng,
+                                p.ground_radius)  # compact: (K, 7 or 8) in a batch
         labels = None
         if p.labels:
             if "bev_labels" in arr:

@@ -1,0 +1,156 @@
+"""Synthetic solid obstacles ray-cast into training scans (an option beyond the paper; off by default).
+
+GSAT learns obstacles only from what the robot never drove over, and the split files an unlabeled cell
+as anomalous only when its latent is already far from the positives. Small solid obstacles (rocks a
+little taller than the platform can step over) look like the low vegetation it drives through and stay
+inside the sphere. This augmentation adds such obstacles to a training scan and labels their cells as
+known anomalies (supervision value `SYNTHETIC_OBSTACLE`), which the losses push out of the sphere and
+regress to tau = 0, whatever their distance (`gsat.losses.cell_sets`).
+
+Each obstacle is an ellipsoid standing on a flat, solid ground point of the scan (yawed, partly sunk).
+The scan's own rays are cast against it from the sensor at the origin of the levelled frame: a ray that
+meets the ellipsoid above the ground before its return moves its point onto the surface. So the faces
+get the sensor's real ray density, and the ground behind falls into the obstacle's shadow. No obstacle
+is put on or within `clearance` of a positive cell. Vectorized over points x obstacles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gsat.bev import Grid
+
+SYNTHETIC_OBSTACLE = -2.0  # supervision grid value of a synthetic obstacle's cell (-1: unvisited, >= 0: tau)
+
+
+@dataclass(frozen=True)
+class ObstacleParams:
+    """Plain arguments of the synthetic obstacles (see `AugmentConfig.obstacles*`); lengths in metres."""
+
+    count: int = 0  # obstacles per training scan (0: off)
+    height_min: float = 0.2  # top above the ground, drawn uniformly
+    height_max: float = 0.5
+    width_min: float = 0.3  # largest horizontal extent, drawn uniformly
+    width_max: float = 1.0
+    range_min: float = 1.2  # xy distance of the obstacle's centre from the sensor
+    range_max: float = 6.0
+    clearance: float = 0.6  # no obstacle centre this close to a positive cell
+    flat: float = 0.08  # a candidate ground point's cell spans at most this much height
+
+
+def obstacle_params(cfg) -> ObstacleParams | None:
+    """Factory: obstacle parameters from an `AugmentConfig`; None when `obstacles` is 0 (the paper)."""
+    if cfg.obstacles <= 0:
+        return None
+    p = ObstacleParams(count=int(cfg.obstacles), height_min=cfg.obstacle_height_min,
+                       height_max=cfg.obstacle_height_max, width_min=cfg.obstacle_width_min,
+                       width_max=cfg.obstacle_width_max)
+    if not (0 < p.height_min <= p.height_max and 0 < p.width_min <= p.width_max):
+        raise ValueError("augment.obstacle_height_min/max and obstacle_width_min/max must be positive ranges [m]")
+    return p
+
+
+def ellipsoid_hits(dirs: np.ndarray, reach: np.ndarray, centres: np.ndarray, axes: np.ndarray,
+                   yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First entry t (N,) [m] of rays from the origin into any of K yawed ellipsoids, and which (N,).
+
+    dirs (N, 3) unit directions, reach (N,) [m]: only entries with 0 < t < reach count (inf / -1 otherwise).
+    centres (K, 3), axes (K, 3) semi-axes, yaw (K,) [rad] about +z.
+    """
+    c, s = np.cos(yaw), np.sin(yaw)  # (K,)
+    o = -centres  # (K, 3) ray origin relative to each centre
+    # into each ellipsoid's frame: rotate by -yaw, then scale to the unit sphere
+    o_l = np.stack([c * o[:, 0] + s * o[:, 1], -s * o[:, 0] + c * o[:, 1], o[:, 2]], axis=1) / axes  # (K, 3)
+    dx, dy, dz = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]  # (N, 1)
+    d_l = np.stack([(c * dx + s * dy) / axes[:, 0], (-s * dx + c * dy) / axes[:, 1],
+                    np.broadcast_to(dz / axes[:, 2], (len(dirs), len(yaw)))], axis=2)  # (N, K, 3)
+    a = (d_l * d_l).sum(axis=2)  # (N, K)
+    b = (d_l * o_l[None]).sum(axis=2)
+    cc = (o_l * o_l).sum(axis=1) - 1.0  # (K,)
+    disc = b * b - a * cc
+    t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a  # (N, K) near root
+    ok = (disc > 0) & (t > 0) & (t < reach[:, None])
+    t = np.where(ok, t, np.inf)
+    which = np.argmin(t, axis=1)
+    t_min = t[np.arange(len(t)), which]
+    return t_min, np.where(np.isfinite(t_min), which, -1)
+
+
+def cell_min_span(points: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point: its flat cell id (N,) (-1 outside), and per cell (nx*ny,) the lowest z and the z span [m]."""
+    ix, iy, inside = grid.cell_index(points)
+    cell = np.where(inside, ix * grid.ny + iy, -1)
+    n = grid.nx * grid.ny
+    lo = np.full(n, np.inf, np.float32)
+    hi = np.full(n, -np.inf, np.float32)
+    z = points[:, 2].astype(np.float32)
+    np.minimum.at(lo, cell[inside], z[inside])
+    np.maximum.at(hi, cell[inside], z[inside])
+    return cell, lo, hi - lo
+
+
+def add_obstacles(points: np.ndarray, supervision: np.ndarray, grid: Grid, rng: np.random.Generator,
+                  params: ObstacleParams) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, C) with `params.count` obstacles cast in (same order), and their cells (nx, ny) bool.
+
+    points: levelled, sensor-centred frame (the sensor at the origin); supervision: G (nx, ny), >= 0 on
+    positive cells. Fewer obstacles (or none) when the scan has fewer candidate ground points.
+    """
+    out = np.array(points, dtype=np.float32, copy=True)
+    cells = np.zeros(grid.shape, dtype=bool)
+    if params.count <= 0 or len(points) == 0:
+        return out, cells
+    xyz = out[:, :3].astype(np.float64)
+    cell, lo, span = cell_min_span(out, grid)
+    # candidates: points at the bottom of a flat cell, in the range band, away from every positive cell
+    r_xy = np.hypot(xyz[:, 0], xyz[:, 1])
+    keep = (cell >= 0) & (r_xy >= params.range_min) & (r_xy <= params.range_max)
+    safe = np.ones(grid.nx * grid.ny, dtype=bool)
+    if (supervision >= 0).any():
+        from scipy import ndimage
+
+        k = int(np.ceil(params.clearance / grid.resolution))
+        near = ndimage.binary_dilation(supervision >= 0, structure=np.ones((2 * k + 1, 2 * k + 1), bool))
+        safe = ~near.ravel()
+    c0 = np.maximum(cell, 0)
+    keep &= safe[c0] & (span[c0] <= params.flat) & (out[:, 2] <= lo[c0] + 0.02)
+    cand = np.flatnonzero(keep)
+    k_obs = min(params.count, len(cand))
+    if k_obs == 0:
+        return out, cells
+    pick = rng.choice(cand, size=k_obs, replace=False)
+    width = rng.uniform(params.width_min, params.width_max, k_obs)
+    height = rng.uniform(params.height_min, params.height_max, k_obs)  # top above the ground
+    sink = rng.uniform(0.1, 0.4, k_obs)  # share of the vertical semi-axis below the ground
+    yaw = rng.uniform(0.0, 2.0 * np.pi, k_obs)
+    aspect = rng.uniform(0.6, 1.0, k_obs)
+    axes = np.stack([0.5 * width, 0.5 * width * aspect, height / (1.0 - sink)], axis=1)  # (K, 3)
+    ground = xyz[pick, 2]
+    centres = np.stack([xyz[pick, 0], xyz[pick, 1], ground + height - axes[:, 2]], axis=1)
+    # rays whose xy line passes within an obstacle's largest semi-axis, beyond the sensor (a few percent)
+    r_xy = np.maximum(r_xy, 1e-9)
+    cross = np.abs(xyz[:, 0:1] * centres[None, :, 1] - xyz[:, 1:2] * centres[None, :, 0]) / r_xy[:, None]  # (N, K)
+    ahead = xyz[:, 0:1] * centres[None, :, 0] + xyz[:, 1:2] * centres[None, :, 1] > 0
+    near_ray = np.flatnonzero(((cross <= axes[None, :, 0]) & ahead).any(axis=1))
+    reach = np.linalg.norm(xyz[near_ray], axis=1)  # (n,)
+    dirs = xyz[near_ray] / np.maximum(reach, 1e-9)[:, None]
+    t, which = ellipsoid_hits(dirs, reach, centres, axes, yaw)
+    ok = which >= 0
+    ok[ok] &= (dirs[ok, 2] * t[ok]) >= ground[which[ok]] - 0.02  # above the obstacle's ground
+    hit = near_ray[ok]
+    out[hit, :3] = (dirs[ok] * t[ok, None]).astype(np.float32)
+    # labelled cells: those with a surface point, and those whose centre the ground footprint covers
+    ix, iy, inside = grid.cell_index(out[hit])
+    cells[ix[inside], iy[inside]] = True
+    cx, cy = grid.cell_centers()
+    gx, gy = np.meshgrid(cx, cy, indexing="ij")  # (nx, ny)
+    foot = np.sqrt(1.0 - sink**2)  # ground-level section / equator
+    cs, sn = np.cos(yaw), np.sin(yaw)
+    for j in range(k_obs):  # K obstacles, each a whole-grid array operation
+        u = cs[j] * (gx - centres[j, 0]) + sn[j] * (gy - centres[j, 1])
+        v = -sn[j] * (gx - centres[j, 0]) + cs[j] * (gy - centres[j, 1])
+        cells |= (u / (axes[j, 0] * foot[j])) ** 2 + (v / (axes[j, 1] * foot[j])) ** 2 <= 1.0
+    cells &= supervision < 0  # never over a positive cell
+    return out, cells
