@@ -123,7 +123,7 @@ def add_obstacles(points: np.ndarray, supervision: np.ndarray, grid: Grid, rng: 
     pick = rng.choice(cand, size=k_obs, replace=False)
     width = rng.uniform(params.width_min, params.width_max, k_obs)
     height = rng.uniform(params.height_min, params.height_max, k_obs)  # top above the ground
-    sink = rng.uniform(0.1, 0.4, k_obs)  # share of the vertical semi-axis below the ground
+    sink = rng.uniform(0.1, 0.4, k_obs)  # the centre lies this share of the vertical semi-axis below the ground
     yaw = rng.uniform(0.0, 2.0 * np.pi, k_obs)
     aspect = rng.uniform(0.6, 1.0, k_obs)
     axes = np.stack([0.5 * width, 0.5 * width * aspect, height / (1.0 - sink)], axis=1)  # (K, 3)
@@ -146,7 +146,7 @@ def add_obstacles(points: np.ndarray, supervision: np.ndarray, grid: Grid, rng: 
     cells[ix[inside], iy[inside]] = True
     cx, cy = grid.cell_centers()
     gx, gy = np.meshgrid(cx, cy, indexing="ij")  # (nx, ny)
-    foot = np.sqrt(1.0 - sink**2)  # ground-level section / equator
+    foot = np.sqrt(1.0 - sink**2)  # ground-level section / equator (a dome: no overhang)
     cs, sn = np.cos(yaw), np.sin(yaw)
     for j in range(k_obs):  # K obstacles, each a whole-grid array operation
         u = cs[j] * (gx - centres[j, 0]) + sn[j] * (gy - centres[j, 1])
