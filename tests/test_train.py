@@ -170,6 +170,22 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(cache, tmp_path, worke
     assert read_metrics(killed)[2]["train_loss"] == read_metrics(tmp_path / "straight")[2]["train_loss"]
 
 
+def test_synthetic_obstacles_enter_the_loss_and_resume_exactly(cache, tmp_path):
+    def cfg():
+        c = tiny_cfg()
+        c.augment.obstacles = 2
+        return c
+
+    train(cache, ["00"], [], tmp_path / "plain", tiny_cfg(), device="cpu", epochs=2, progress=False)
+    train(cache, ["00"], [], tmp_path / "straight", cfg(), device="cpu", epochs=2, progress=False)
+    train(cache, ["00"], [], tmp_path / "killed", cfg(), device="cpu", epochs=1, progress=False)
+    train(cache, ["00"], [], tmp_path / "killed", cfg(), device="cpu", epochs=2, resume=True, progress=False)
+    a, b = load_checkpoint(tmp_path / "straight" / "last.pt"), load_checkpoint(tmp_path / "killed" / "last.pt")
+    assert _same_weights(a["model"], b["model"])
+    plain, straight = read_metrics(tmp_path / "plain"), read_metrics(tmp_path / "straight")
+    assert straight[0]["train_anom"] != plain[0]["train_anom"]  # the synthetic cells' own terms are in the loss
+
+
 def test_workers_do_not_change_the_result(cache, tmp_path):
     train(cache, ["00"], [], tmp_path / "w0", tiny_cfg(0), device="cpu", epochs=1, progress=False)
     train(cache, ["00"], [], tmp_path / "w2", tiny_cfg(2), device="cpu", epochs=1, progress=False)
