@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gsat.baselines.elevation import cell_maxima
 from gsat.bev import Grid
 
 SYNTHETIC_OBSTACLE = -2.0  # supervision grid value of a synthetic obstacle's cell (-1: unvisited, >= 0: tau)
@@ -79,15 +80,12 @@ def ellipsoid_hits(dirs: np.ndarray, reach: np.ndarray, centres: np.ndarray, axe
 
 
 def cell_min_span(points: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per point: its flat cell id (N,) (-1 outside), and per cell (nx*ny,) the lowest z and the z span [m]."""
+    """Per point: its flat cell id (N,) (-1 outside); per cell (nx*ny,): lowest z and z span [m], NaN if empty."""
     ix, iy, inside = grid.cell_index(points)
     cell = np.where(inside, ix * grid.ny + iy, -1)
-    n = grid.nx * grid.ny
-    lo = np.full(n, np.inf, np.float32)
-    hi = np.full(n, -np.inf, np.float32)
-    z = points[:, 2].astype(np.float32)
-    np.minimum.at(lo, cell[inside], z[inside])
-    np.maximum.at(hi, cell[inside], z[inside])
+    n, z = grid.nx * grid.ny, points[inside, 2]
+    hi = cell_maxima(cell[inside], z, n)  # NaN where empty
+    lo = -cell_maxima(cell[inside], -z, n)
     return cell, lo, hi - lo
 
 
