@@ -94,6 +94,8 @@ def test_shipped_legged_config_changes_only_its_four_settings():
     assert Config().model.ground_radius == 0.0  # the paper's 7 point features
     with pytest.raises(ConfigError, match="model.ground_radius"):
         apply_overrides(Config(), ["model.ground_radius=-0.5"])
+    with pytest.raises(ConfigError, match="augment.obstacle_height_min"):
+        apply_overrides(Config(), ["augment.obstacles=4", "augment.obstacle_height_min=0.6"])  # above the max
     assert Config().loss.split_scale == 1.0  # eq. 9 splits at the radius
     with pytest.raises(ConfigError, match="loss.split_scale"):
         apply_overrides(Config(), ["loss.split_scale=0"])

@@ -282,6 +282,11 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("pillars.max_points: must be at least 1")
     if cfg.loss.synthetic_weight < 0:
         raise ConfigError("loss.synthetic_weight: must be >= 0")
+    a = cfg.augment
+    if a.obstacles < 0 or not (0 < a.obstacle_height_min <= a.obstacle_height_max
+                               and 0 < a.obstacle_width_min <= a.obstacle_width_max):
+        raise ConfigError("augment.obstacles must be >= 0, and augment.obstacle_height_min/max and "
+                          "obstacle_width_min/max positive ranges (min <= max) [m]")
     if cfg.loss.split_scale <= 0:
         raise ConfigError("loss.split_scale: must be positive (1: the paper's split at the radius)")
     if cfg.model.backbone_convs < 0 or cfg.model.backbone_dilation < 1:

@@ -45,12 +45,9 @@ def obstacle_params(cfg) -> ObstacleParams | None:
     """Factory: obstacle parameters from an `AugmentConfig`; None when `obstacles` is 0 (the paper)."""
     if cfg.obstacles <= 0:
         return None
-    p = ObstacleParams(count=int(cfg.obstacles), height_min=cfg.obstacle_height_min,
-                       height_max=cfg.obstacle_height_max, width_min=cfg.obstacle_width_min,
-                       width_max=cfg.obstacle_width_max)
-    if not (0 < p.height_min <= p.height_max and 0 < p.width_min <= p.width_max):
-        raise ValueError("augment.obstacle_height_min/max and obstacle_width_min/max must be positive ranges [m]")
-    return p
+    return ObstacleParams(count=int(cfg.obstacles), height_min=cfg.obstacle_height_min,
+                          height_max=cfg.obstacle_height_max, width_min=cfg.obstacle_width_min,
+                          width_max=cfg.obstacle_width_max)  # ranges checked with the config (`gsat.config`)
 
 
 def ellipsoid_hits(dirs: np.ndarray, reach: np.ndarray, centres: np.ndarray, axes: np.ndarray,

@@ -189,7 +189,8 @@ class SampleDataset(Dataset):
         points, traj = arr["points"], arr["traj"]  # (N, 4), (K, 4) levelled frame [m, rad]
         if train:
             seq = np.random.SeedSequence([p.seed, p.pillar_seed, epoch, i])
-            aug_rng, pil_rng, obs_rng = (np.random.default_rng(s) for s in seq.spawn(3))
+            aug_seed, pil_seed, obs_seed = seq.spawn(3)  # fixed order: the streams do not depend on the options
+            aug_rng, pil_rng = np.random.default_rng(aug_seed), np.random.default_rng(pil_seed)
             if p.augment is not None:
                 points, traj, _ = augment(points, traj, aug_rng, p.augment, self.ground(i, points))
         else:
@@ -199,7 +200,7 @@ class SampleDataset(Dataset):
         else:
             g = supervision_grid(traj, arr["tau"], p.grid, p.footprint_length, p.footprint_width)
         if train and p.obstacles is not None:
-            points, obstacle_cells = add_obstacles(points, g, p.grid, obs_rng, p.obstacles)
+            points, obstacle_cells = add_obstacles(points, g, p.grid, np.random.default_rng(obs_seed), p.obstacles)
             g = np.where(obstacle_cells, np.float32(SYNTHETIC_OBSTACLE), g)
         pillars = pillar_points(points, p.grid, p.z_min, p.z_max, p.max_points, pil_rng,
                                 p.ground_radius)  # compact: (K, 7 or 8) in a batch
