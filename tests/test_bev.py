@@ -14,6 +14,7 @@ from gsat.bev import (
     GridAlignmentError,
     _sort_by_cell,
     crop_points,
+    feature_spread,
     local_ground,
     pillar_points,
     pillarize,
@@ -460,3 +461,26 @@ def test_pillar_points_with_the_ground_feature_add_the_height_above_the_local_gr
     assert height[ramp].max() < 0.2 * 0.6 * np.sqrt(2) + 0.02
     empty = pillar_points(np.zeros((0, 3), np.float32), grid, ground_radius=0.6)
     assert empty.padded().features.shape == (0, M, 8)
+
+
+def test_pillar_points_with_the_permeability_add_it_as_a_per_pillar_column_after_the_ground():
+    rng = np.random.default_rng(3)
+    cloud = np.c_[rng.uniform(-1.4, 1.4, (5000, 2)), rng.uniform(-1.0, 0.0, 5000)].astype(np.float32)
+    grid = Grid.centered(3.0, 3.0, 0.15)
+    plain = pillar_points(cloud, grid, seed=1, ground_radius=0.6)
+    pp = pillar_points(cloud, grid, seed=1, ground_radius=0.6, permeability=True)
+    assert pp.n_features == N_FEATURES + 2 and (pp.permeability > 0).any()
+    np.testing.assert_array_equal(pp.points, plain.points)
+    f = pp.point_features()
+    np.testing.assert_array_equal(f[:, :N_FEATURES + 1], plain.point_features())  # eq. 4 and z - ground first
+    kpid = np.repeat(np.arange(len(pp.counts)), pp.counts)
+    np.testing.assert_array_equal(f[:, N_FEATURES + 1], pp.permeability[kpid])  # constant over a pillar
+    assert pp.pillar_terms().shape == (len(pp.counts), 6)
+    padded = pp.padded()
+    assert padded.features.shape[2] == 9
+    np.testing.assert_array_equal(padded.features[:, :, :8], plain.padded().features)
+    real = np.arange(M)[None, :] < pp.counts[:, None]  # (P, M)
+    np.testing.assert_array_equal(padded.features[:, :, 8][~real], 0.0)  # padding stays zero
+    only = pillar_points(cloud, grid, seed=1, permeability=True)  # without the ground: column 7
+    np.testing.assert_array_equal(only.point_features()[:, N_FEATURES], pp.permeability[kpid])
+    assert feature_spread(True, True).shape == (3, 9) and not feature_spread(True, True)[:, 8].any()

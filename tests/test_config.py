@@ -92,6 +92,7 @@ def test_shipped_legged_config_changes_only_its_four_settings():
     with pytest.raises(ConfigError, match="past_window"):
         apply_overrides(Config(), ["supervision.past_window=-1"])
     assert Config().model.ground_radius == 0.0  # the paper's 7 point features
+    assert Config().model.permeability is False
     with pytest.raises(ConfigError, match="model.ground_radius"):
         apply_overrides(Config(), ["model.ground_radius=-0.5"])
     with pytest.raises(ConfigError, match="augment.obstacle_height_min"):

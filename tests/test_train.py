@@ -79,18 +79,21 @@ def test_one_epoch_lowers_the_loss(cache, tmp_path):
     assert after < 0.95 * before, (before, after)
 
 
-def test_the_ground_feature_trains_and_maps_with_eight_point_features(cache, tmp_path):
+@pytest.mark.parametrize(("ground_radius", "permeability"), [(0.6, False), (0.6, True)])
+def test_the_extra_point_features_train_and_map(cache, tmp_path, ground_radius, permeability):
     from gsat.predict import GSATPredictor
 
     cfg = tiny_cfg()
-    cfg.model.ground_radius = 0.6
+    cfg.model.ground_radius, cfg.model.permeability = ground_radius, permeability
+    n_in = 7 + (ground_radius > 0) + permeability
     train(cache, ["00"], ["01"], tmp_path / "run", cfg, device="cpu", epochs=1, progress=False)
     net, _ = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))
-    assert net.pillar_encoder.linear.in_features == 8
+    assert net.pillar_encoder.linear.in_features == n_in
     item = SampleDataset(cache, ["01"], sample_params(cfg, model_grid(cfg), train=True))[0]
-    assert item.pillars.n_features == 8 and item.pillars.ground is not None
+    assert item.pillars.n_features == n_in and item.pillars.ground is not None
+    assert (item.pillars.permeability is not None) == permeability
     pred = GSATPredictor.from_checkpoint(tmp_path / "run" / "last.pt")
-    assert pred.ground_radius == 0.6
+    assert pred.ground_radius == ground_radius and pred.permeability == permeability
     scan = np.load(sorted((cache / "01").glob("*.npz"))[0])["points"]
     layers = pred.predict(scan)
     assert np.isfinite(layers.traversability[layers.observed]).all() and layers.observed.sum() > 100

@@ -9,17 +9,27 @@ import numpy as np
 
 from gsat.data.ontology import ANOMALOUS, NORMAL, UNKNOWN
 
-N_FEATURES = 7  # x_l, y_l, z, x_c, y_c, z_c, sigma_z (eq. 4); 8 with the local ground height (`local_ground`)
+N_FEATURES = 7  # x_l, y_l, z, x_c, y_c, z_c, sigma_z (eq. 4); + z - ground (`local_ground`), + permeability
 _BLAS_ROWS = 12288  # rows per sgemm call: 7 * 12288 * 3 <= 65536 * 4, OpenBLAS's threading threshold
 # (3, 7) copies a point's [x_l, y_l, z] into feature columns 0-2 and 3-5.
 _SPREAD = np.array([[1, 0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 1, 0, 0], [0, 0, 1, 0, 0, 1, 0]], dtype=np.float32)
-# (3, 8) the same, and z also into column 7 (z - ground, the ground subtracted per pillar).
-_SPREAD_GROUND = np.concatenate([_SPREAD, np.float32([[0], [0], [1]])], axis=1)
 
 
-def n_point_features(ground_radius: float) -> int:
-    """Point features per point: 7 (eq. 4), or 8 when ground_radius > 0 adds the height above the local ground."""
-    return N_FEATURES + (ground_radius > 0)
+def feature_spread(ground: bool = False, permeability: bool = False) -> np.ndarray:
+    """(3, F) float32 spreading a point's [x_l, y_l, z] to its feature columns (the rest are per-pillar terms).
+
+    Columns: eq. 4's 7; then z - ground (z spread, the ground subtracted per pillar) with `ground`; then the
+    pillar's ray permeability (a per-pillar constant, nothing spread) with `permeability`.
+    """
+    cols = [_SPREAD] + ([np.float32([[0], [0], [1]])] if ground else []) + ([np.zeros((3, 1), np.float32)]
+                                                                          if permeability else [])
+    return np.ascontiguousarray(np.concatenate(cols, axis=1))
+
+
+def n_point_features(ground_radius: float, permeability: bool = False) -> int:
+    """Point features per point: 7 (eq. 4), + 1 when ground_radius > 0 (height above the local ground), + 1
+    with the ray permeability (`gsat.permeability`)."""
+    return N_FEATURES + (ground_radius > 0) + bool(permeability)
 
 
 class GridAlignmentError(ValueError):
@@ -221,22 +231,23 @@ class PillarPoints:
     grid: Grid
     max_points: int
     _cells: np.ndarray | None = field(default=None, repr=False)  # (P,) int64 linear index, see `cell_index`
-    ground: np.ndarray | None = None  # (P,) float32 local ground height [m] (`local_ground`): 8th feature z - ground
+    ground: np.ndarray | None = None  # (P,) float32 local ground height [m] (`local_ground`): feature z - ground
+    permeability: np.ndarray | None = None  # (P,) float32 ray permeability in [0, 1] (`gsat.permeability`)
 
     @property
     def n_features(self) -> int:
-        """Point features per point: 7 (eq. 4), or 8 with the height above the local ground."""
-        return N_FEATURES + (self.ground is not None)
+        """Point features per point: 7 (eq. 4), + the height above the local ground, + the permeability."""
+        return N_FEATURES + (self.ground is not None) + (self.permeability is not None)
 
     def pillar_terms(self) -> np.ndarray:
-        """Per-pillar constants (P, 4 or 5) float32 [-mean x_l, -mean y_l, -mean z, sigma_z(, -ground)].
+        """Per-pillar constants (P, 4..6) float32 [-mean x_l, -mean y_l, -mean z, sigma_z(, -ground)(, perm)].
 
         A point's features are [x_l, y_l, z] spread to their columns plus these (`point_features`), which
         lets the BN-folded encoder split its linear layer into a per-point and a per-pillar term.
         """
-        if self.ground is None:
-            return self.offsets
-        return np.concatenate([self.offsets, -self.ground[:, None]], axis=1)
+        extra = [v[:, None] for v in (None if self.ground is None else -self.ground, self.permeability)
+                 if v is not None]
+        return np.concatenate([self.offsets, *extra], axis=1) if extra else self.offsets
 
     def point_features(self, out: np.ndarray | None = None) -> np.ndarray:
         """Features (K, F) float32 of the kept points, pillar-major, in the columns of `padded()` (F = n_features).
@@ -252,9 +263,9 @@ class PillarPoints:
                              f"got {out.dtype} {out.shape}")
         if n_pil == 0:
             return np.zeros((0, nf), np.float32) if out is None else out
-        table = np.zeros((n_pil, nf), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0 (z)]
+        table = np.zeros((n_pil, nf), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0 (z) (0)]
         table[:, 3:] = self.pillar_terms()
-        spread = _SPREAD if self.ground is None else _SPREAD_GROUND
+        spread = feature_spread(self.ground is not None, self.permeability is not None)
         kpid = np.repeat(np.arange(n_pil), self.counts.astype(np.int64))  # (K,) pillar of each kept point
         # Rows (K, F) = table[kpid] + [xl yl z] @ spread by BLAS (exact: products with 1 and 0), in blocks
         # small enough that OpenBLAS stays on this thread (its spinning helpers stall a loaded machine).
@@ -272,7 +283,7 @@ class PillarPoints:
 
     def padded(self) -> Pillars:
         """The zero-padded pillar tensor (P, M, F) of eq. 4: [x_l, y_l, z, x_l - mean, y_l - mean, z - mean, sigma]
-        (and z - ground with `ground`)."""
+        (and z - ground with `ground`, the permeability with `permeability`)."""
         m, n_pil, nf = self.max_points, len(self.counts), self.n_features
         if n_pil == 0:
             return Pillars(np.zeros((0, m, nf), np.float32), self.coords, self.counts, self.grid)
@@ -318,13 +329,16 @@ def pillar_points(
     max_points: int = 32,
     seed: int | np.random.Generator | None = 0,
     ground_radius: float = 0.0,
+    permeability: bool = False,
 ) -> PillarPoints:
     """Crop points (N, >=3) to the grid and z range, group them into pillars, keep a seeded random subset of M.
 
     Pillar means, sigma_z and z_max are taken over all points of the pillar, before the cap to M. The subset
     (and the order of the points in a pillar) depends on the seed and on the points, not on their order
     in the input: a permuted cloud gives the same pillars bit for bit (`point_ranks`). ground_radius > 0 [m]
-    also gives each pillar its local ground height (`local_ground`, the 8th feature z - ground).
+    also gives each pillar its local ground height (`local_ground`, the feature z - ground); `permeability`
+    its ray permeability (`gsat.permeability`: every finite point of `points` is a ray from the sensor at the
+    origin, so the points must be in the levelled sensor frame).
     """
     m = int(max_points)
     nx, ny, res = grid.nx, grid.ny, grid.resolution
@@ -337,7 +351,8 @@ def pillar_points(
     if n == 0:
         return PillarPoints(np.zeros((3, 0), np.float32), np.zeros(0, np.int32), np.zeros((0, 2), np.int32),
                             np.zeros((0, 4), np.float32), np.zeros(0, np.float32), grid, m,
-                            ground=np.zeros(0, np.float32) if ground_radius > 0 else None)
+                            ground=np.zeros(0, np.float32) if ground_radius > 0 else None,
+                            permeability=np.zeros(0, np.float32) if permeability else None)
 
     # Cell index as in Grid.cell_index (float32), capped against rounding just below x_max. Only the
     # cropped points' keys are used, so garbage (and silenced warnings) from NaN or far points do not matter.
@@ -388,10 +403,18 @@ def pillar_points(
         top = top[cells]  # (P,) highest z [m]
     else:
         top = np.maximum.reduceat(pts[2], starts)
-    ground = None
-    if ground_radius > 0:
+    ground = perm = None
+    if ground_radius > 0 or permeability:
         low = np.minimum.reduceat(pts[2], starts)  # (P,) lowest z [m] of each pillar, before the cap
+    if ground_radius > 0:
         ground = local_ground(cells, low, grid, ground_radius)
+    if permeability:
+        from gsat.permeability import PERMEABILITY_FLOOR, ray_permeability
+
+        pid = np.repeat(np.arange(n_pil), counts)  # (n,) pillar of each sorted point
+        high = pts[2] > np.take(low, pid) + np.float32(PERMEABILITY_FLOOR)  # (n,) above its pillar's floor
+        ends = np.bincount(pid[high], minlength=n_pil)  # (P,) rays that end in the pillar's band
+        perm = ray_permeability(points, cells, low, top, ends, grid)
 
     # The first min(count, M) sorted points of each pillar are kept (a random subset: random order in a cell).
     kept_counts = np.minimum(counts, m)  # (P,)
@@ -406,7 +429,7 @@ def pillar_points(
     coords = np.empty((n_pil, 2), dtype=np.int32)  # [ix, iy] by // and - (np.divmod is not vectorized)
     coords[:, 0] = cells // ny
     coords[:, 1] = cells - coords[:, 0] * ny
-    return PillarPoints(pts, kept_counts.astype(np.int32), coords, offsets, top, grid, m, cells, ground)
+    return PillarPoints(pts, kept_counts.astype(np.int32), coords, offsets, top, grid, m, cells, ground, perm)
 
 
 def local_ground(cells: np.ndarray, z_low: np.ndarray, grid: Grid, radius: float) -> np.ndarray:

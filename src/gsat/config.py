@@ -78,6 +78,9 @@ class ModelConfig:
     # > 0: an 8th point feature, each point's height above the local ground (the lowest point within this
     # half-width [m], `gsat.bev.local_ground`), beside eq. 4's absolute z; 0: the paper's 7 features
     ground_radius: float = 0.0  # [m]
+    # a further point feature, each pillar's ray permeability (`gsat.permeability`: the share of the scan's rays
+    # that pass through the cell's occupied height band; rocks stop them, foliage does not); false: the paper
+    permeability: bool = False
     empty_cells_unknown: bool = True  # maps mark cells without points unknown
 
 

@@ -70,7 +70,7 @@ import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
-from gsat.bev import Grid, Pillars, n_point_features
+from gsat.bev import Grid, Pillars, feature_spread, n_point_features
 from gsat.model.backbone import folded_bn, sample_aligned, upsample_aligned
 from gsat.model.net import DenseMaps, GSATInference, GSATNet, pillar_stats, pillar_stats_from_offsets
 from gsat.model.pillar_encoder import exporting, linear_cell_index
@@ -139,13 +139,13 @@ class FusedGSATNet(nn.Module):
             self.register_buffer("latent_shift", (bn.bias - bn.running_mean * scale).detach().clone())
         # Compact encoder (`encode_pillar_points`): W f = (W_p + W_c) [x_l y_l z] + W_c (-mean) + w_s sigma_z for
         # f = [p, p - mean, sigma_z], and the per-pillar part is constant over the pillar's points.
-        # With the 8th feature z - ground: + w_g z per point and w_g (-ground) per pillar.
-        w = self.point_linear.weight.detach()  # (C, 7 or 8)
-        per_point = w[:, 0:3] + w[:, 3:6]  # (C, 3)
-        if w.shape[1] == 8:
-            per_point[:, 2] += w[:, 7]
+        # With the feature z - ground: + w_g z per point and w_g (-ground) per pillar; the permeability is a
+        # per-pillar constant (`gsat.bev.feature_spread`).
+        w = self.point_linear.weight.detach()  # (C, F)
+        spread = torch.from_numpy(feature_spread(net.ground_feature, net.permeability_feature)).to(w)  # (3, F)
+        per_point = w @ spread.t()  # (C, 3): W_p + W_c (+ w_g on z)
         self.register_buffer("point_weight_t", per_point.t().contiguous())  # (3, C) per point
-        self.register_buffer("pillar_weight_t", w[:, 3:].t().contiguous())  # (4 or 5, C) on [-mean, sigma_z(, -g)]
+        self.register_buffer("pillar_weight_t", w[:, 3:].t().contiguous())  # (4..6, C) on `pillar_terms`
         # The two 1x1 convs as linear layers on the (h*w, C) rows of the channels_last stride-2 map.
         self.register_buffer("neck_weight", self.neck[0].weight.detach()[:, :, 0, 0].clone())  # (D, C)
         quarter = 0.25 * self.cell_linear.weight.detach()[:, :, 0, 0]  # (H, D): / 4 of the 4-tap mean folded in
@@ -390,10 +390,11 @@ def predictor_metadata(predictor, source: str = "") -> dict[str, str]:
         "z_min": float(predictor.z_range[0]), "z_max": float(predictor.z_range[1]),
         "max_points": int(predictor.max_points),
         "ground_radius": float(predictor.ground_radius),
+        "permeability": bool(predictor.permeability),
         "empty_unknown": bool(predictor.empty_unknown),
         "gsat_version": __version__,
         "source": str(source),
-        "inputs": f"features (P,M,{n_point_features(predictor.ground_radius)}) float32; "
+        "inputs": f"features (P,M,{n_point_features(predictor.ground_radius, predictor.permeability)}) float32; "
                   "coords (P,2) int64 [ix,iy]; counts (P,) int64",
         "outputs": "tau (nx,ny); distance (nx,ny); latent (nx,ny,L); NaN on empty cells",
     }

@@ -58,7 +58,7 @@ class GSATPredictor:
 
     def __init__(self, net, center: torch.Tensor, radius: float, grid: Grid, z_range: tuple[float, float] = (-2, 2),
                  max_points: int = 32, device: str | torch.device = "cpu", empty_unknown: bool = True,
-                 ground_radius: float = 0.0):
+                 ground_radius: float = 0.0, permeability: bool = False):
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         self.net.nx, self.net.ny = grid.nx, grid.ny  # fully convolutional: any grid of the trained resolution
@@ -67,6 +67,7 @@ class GSATPredictor:
         self.grid, self.z_range, self.max_points = grid, z_range, max_points
         self.empty_unknown = empty_unknown
         self.ground_radius = float(ground_radius)  # [m] > 0: the 8th point feature (`gsat.bev.local_ground`)
+        self.permeability = bool(permeability)  # the ray permeability feature (`gsat.permeability`)
 
     @classmethod
     def from_checkpoint(cls, path: Path, grid: Grid | None = None, device: str | torch.device = "cpu",
@@ -84,12 +85,13 @@ class GSATPredictor:
         if abs(grid.resolution - trained.resolution) > 1e-9:
             raise ValueError(f"{path}: trained at {trained.resolution} m cells, asked for {grid.resolution} m")
         return cls(net, sphere.center, float(sphere.radius), grid, z_range or (cfg.grid.z_min, cfg.grid.z_max),
-                   cfg.pillars.max_points, device, cfg.model.empty_cells_unknown, cfg.model.ground_radius)
+                   cfg.pillars.max_points, device, cfg.model.empty_cells_unknown, cfg.model.ground_radius,
+                   cfg.model.permeability)
 
     def pillar_points(self, points: np.ndarray) -> PillarPoints:
         """Compact pillars of a levelled scan on the predictor's grid (seed 0)."""
         return pillar_points(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0,
-                             ground_radius=self.ground_radius)
+                             ground_radius=self.ground_radius, permeability=self.permeability)
 
     def pillars(self, points: np.ndarray):
         """Padded pillars (eq. 4) of a levelled scan on the predictor's grid."""
@@ -108,7 +110,7 @@ class GSATPredictor:
             return layers_from_pillars(pp, np.zeros(0, np.float32), np.zeros(0, np.float32), self.radius)
         counts = torch.from_numpy(pp.counts.astype(np.int64)).to(self.device)
         if self.empty_unknown and hasattr(self.net, "encode_pillar_points"):
-            offsets = torch.from_numpy(pp.pillar_terms()).to(self.device)  # (P, 4 or 5)
+            offsets = torch.from_numpy(pp.pillar_terms()).to(self.device)  # (P, 4..6)
             if pp.points.shape[1] >= SLOT_MAJOR_POINTS:  # many points: slot-major max beats segment_reduce
                 rows, by_count, widths = pp.slot_order()
                 points_t = torch.from_numpy(np.take(pp.points, rows, axis=1).T).to(self.device)  # (K, 3)
@@ -253,12 +255,13 @@ class OnnxPredictor:
         self.z_range = (float(meta["z_min"]), float(meta["z_max"]))
         self.max_points = int(meta["max_points"])
         self.ground_radius = float(meta.get("ground_radius", 0.0))
+        self.permeability = bool(meta.get("permeability", False))
         self.empty_unknown = bool(meta.get("empty_unknown", True))
 
     def pillar_points(self, points: np.ndarray) -> PillarPoints:
         """Compact pillars of a levelled scan on the model's grid (same seed as GSATPredictor)."""
         return pillar_points(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0,
-                             ground_radius=self.ground_radius)
+                             ground_radius=self.ground_radius, permeability=self.permeability)
 
     def pillars(self, points: np.ndarray):
         """Padded pillars (the model's input) of a levelled scan."""

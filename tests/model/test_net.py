@@ -39,6 +39,16 @@ def test_parameter_count_matches_the_authors_size():
     assert skip == 16 * 32 + 2 * 32  # Linear(16 -> 32) without bias, BN affine
 
 
+def test_feature_layout_follows_the_config_and_rejects_a_width_it_cannot_read():
+    both = build_model(ModelConfig(ground_radius=0.6, permeability=True), 8, 8)
+    assert both.pillar_encoder.linear.in_features == 9 and both.ground_feature and both.permeability_feature
+    perm = build_model(ModelConfig(permeability=True), 8, 8)
+    assert perm.pillar_encoder.linear.in_features == 8 and not perm.ground_feature
+    assert build_model(ModelConfig(ground_radius=0.6), 8, 8).ground_feature
+    with pytest.raises(ValueError, match="in_features 10"):
+        GSATNet(8, 8, in_features=10)
+
+
 def test_latent_activation_switch_makes_the_branches_read_z_itself():
     authors = build_model(ModelConfig(), 8, 8).head
     plain = build_model(ModelConfig(latent_activation=False), 8, 8).head

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from gsat.bev import n_point_features
+from gsat.bev import N_FEATURES, n_point_features
 from gsat.model.backbone import Backbone, Neck, folded_bn, upsample_aligned
 from gsat.model.head import TraversabilityHead
 from gsat.model.pillar_encoder import PillarEncoder, PillarSkip, linear_cell_index, scatter_to_canvas
@@ -89,8 +89,15 @@ class GSATNet(nn.Module):
         cell_skip: str = "none",
         backbone_convs: int = 3,
         backbone_dilation: int = 1,
+        permeability: bool = False,
     ):
         super().__init__()
+        # The feature layout (`gsat.bev.feature_spread`): eq. 4's 7, then z - ground, then the permeability.
+        self.permeability_feature = bool(permeability)
+        self.ground_feature = in_features - N_FEATURES - self.permeability_feature == 1
+        if in_features - N_FEATURES - self.permeability_feature not in (0, 1):
+            raise ValueError(f"in_features {in_features}: 7 (eq. 4), + 1 with the ground height, + 1 with "
+                             f"the permeability (permeability={permeability})")
         if cell_skip not in CELL_SKIPS:
             raise ValueError(f"cell_skip must be one of {', '.join(CELL_SKIPS)}, got {cell_skip!r}")
         self.cell_skip = cell_skip
@@ -312,7 +319,8 @@ def build_model(cfg, nx: int, ny: int) -> GSATNet:
     return GSATNet(
         nx,
         ny,
-        in_features=n_point_features(cfg.ground_radius),
+        in_features=n_point_features(cfg.ground_radius, cfg.permeability),
+        permeability=cfg.permeability,
         pillar_channels=cfg.pillar_channels,
         backbone_channels=cfg.backbone_channels,
         feature_dim=cfg.feature_dim,

@@ -1,0 +1,83 @@
+"""Ray permeability of BEV cells: the share of LiDAR rays that pass through a cell's occupied height band.
+
+An option beyond the paper (`model.permeability`). Point statistics alone hardly tell a rock from a low bush
+of the same height; the rays tell: a solid rock stops every ray that enters its height band, foliage lets
+most of them through to the ground or to what stands behind. Per cell with an occupied band (its highest
+point more than `floor` above its lowest one), a ray from the sensor at the origin of the levelled frame
+*passes* when its azimuth lies within the cell's angular extent, its return lies beyond the cell, and its
+height where it crosses the cell lies in the band (lowest point + floor, highest point); a point of the cell
+above the floor is a ray that *ends* in it. permeability = passes / (passes + ends), 0 where the cell has no
+band (flat ground: nothing to pass through). Every finite point of the scan is a ray, whatever the grid.
+
+Vectorized: the rays sorted by azimuth once, each banded cell takes the contiguous run of rays in its angular
+extent (`np.searchsorted`), and the (cell, ray) pairs are tested as flat arrays, in chunks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PERMEABILITY_FLOOR = 0.05  # [m] a cell's band starts this far above its lowest point
+_PAIRS_PER_CHUNK = 1 << 20  # (cell, ray) pairs tested at once (~30 MB of temporaries)
+
+
+def ray_permeability(rays: np.ndarray, cells: np.ndarray, low: np.ndarray, top: np.ndarray, ends: np.ndarray,
+                     grid, floor: float = PERMEABILITY_FLOOR) -> np.ndarray:
+    """Permeability (P,) float32 in [0, 1] of pillars, from the rays of a levelled scan (sensor at the origin).
+
+    rays (N, >=3) [m] the scan's points (non-finite ones skipped); cells (P,) linear cell indices ix * ny + iy
+    of the pillars on `grid`; low, top (P,) [m] their lowest and highest point; ends (P,) their points higher
+    than low + floor.
+    """
+    perm = np.zeros(len(cells), np.float32)
+    low, top = np.asarray(low, np.float32), np.asarray(top, np.float32)
+    band = np.flatnonzero(top > low + np.float32(floor))  # (Q,) pillars with an occupied band
+    xyz = np.asarray(rays, dtype=np.float64)[:, :3]
+    xyz = xyz[np.isfinite(xyz).all(axis=1)]
+    rho = np.hypot(xyz[:, 0], xyz[:, 1])  # (N,) horizontal range of each return [m]
+    xyz, rho = xyz[rho > 0], rho[rho > 0]
+    if len(band) == 0 or len(xyz) == 0:
+        return perm
+    res = grid.resolution
+    ix, iy = np.divmod(cells[band].astype(np.int64), grid.ny)
+    xc = grid.x_min + (ix + 0.5) * res  # (Q,) cell centres [m]
+    yc = grid.y_min + (iy + 0.5) * res
+    rho_c = np.hypot(xc, yc)
+    away = rho_c > res  # the sensor's own cell and its neighbours see every ray: left at 0
+    band, xc, yc, rho_c = band[away], xc[away], yc[away], rho_c[away]
+    if len(band) == 0:
+        return perm
+
+    az = np.arctan2(xyz[:, 1], xyz[:, 0])  # (N,) azimuth of each ray [rad]
+    order = np.argsort(az, kind="stable")
+    az_ext = np.concatenate([az[order] - 2 * np.pi, az[order], az[order] + 2 * np.pi])  # (3N,) wraps around
+    rho_ext = np.tile(rho[order].astype(np.float32), 3)  # (3N,) range of each entry's ray [m]
+    slope_ext = np.tile((xyz[order, 2] / rho[order]).astype(np.float32), 3)  # (3N,) its height per metre
+    # Angular extent of each cell: its corners' azimuths about the centre's (a cell off the sensor spans < pi).
+    a_c = np.arctan2(yc, xc)  # (Q,)
+    h = 0.5 * res
+    corners = np.stack([np.arctan2(yc + dy, xc + dx) for dx in (-h, h) for dy in (-h, h)], axis=1)  # (Q, 4)
+    rel = np.angle(np.exp(1j * (corners - a_c[:, None])))  # (Q, 4) wrapped to (-pi, pi]
+    start = np.searchsorted(az_ext, a_c + rel.min(axis=1), side="left")  # (Q,) first ray of the run
+    count = np.searchsorted(az_ext, a_c + rel.max(axis=1), side="right") - start  # (Q,) rays in the run
+
+    # A ray passes when it ends beyond the cell and its height at the cell's range, slope * rho_c, is in the band.
+    beyond = (rho_c + h).astype(np.float32)  # (Q,) [m]
+    s_lo = ((low[band] + np.float32(floor)) / rho_c).astype(np.float32)  # (Q,) the band as slopes
+    s_hi = (top[band] / rho_c).astype(np.float32)
+    passes = np.zeros(len(band), np.int64)
+    bounds = np.cumsum(count)
+    first = 0
+    while first < len(band):  # chunks of whole cells, ~_PAIRS_PER_CHUNK pairs each
+        last = max(first + 1, int(np.searchsorted(bounds, bounds[first] - count[first] + _PAIRS_PER_CHUNK)))
+        n = count[first:last]
+        cell = np.repeat(np.arange(last - first), n)  # (S,) cell of each pair, from `first`
+        j = np.repeat(start[first:last] - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))  # (S,) run entry
+        slope = slope_ext[j]
+        through = (rho_ext[j] > beyond[first:last][cell]) & (slope > s_lo[first:last][cell])
+        through &= slope < s_hi[first:last][cell]
+        passes[first:last] = np.bincount(cell[through], minlength=last - first)
+        first = last
+    ends_b = ends[band]
+    perm[band] = passes / np.maximum(passes + ends_b, 1)
+    return perm
