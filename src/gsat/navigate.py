@@ -310,7 +310,7 @@ def _draw_trial(world, model, planner: Planner, patch: dict, low: np.ndarray, fa
             continue
         d0 = waypoints[0] - start
         yaw = float(np.arctan2(d0[1], d0[0]))
-        if in_collision(model, start[0], start[1], yaw):
+        if in_collision(model, start[0], start[1], yaw, slope_contact="cell"):  # free under either rule
             continue
         info = {"patch_centre": [round(float(v), 2) for v in c], "patch_area_m2": round(patch["area"], 1),
                 "route": tp.route, "rigid_obstacles_near": near, "rigid_obstacles_crossed": crossed,

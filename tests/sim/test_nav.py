@@ -50,7 +50,7 @@ def block(model: PlatformModel, x0: float, x1: float, y0: float, y1: float) -> N
     """Mark the cells whose centres lie in [x0, x1] x [y0, y1] as impassable in the truth (not in the mesh)."""
     X, Y = cell_centres(model.f.grid)
     inside = (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
-    model.blocked[inside] = True
+    model.blocked[inside] = model.obstructed[inside] = True
     model.static_eta[inside] = 0.0
 
 
@@ -84,6 +84,30 @@ def test_footprint_collision_against_the_truth():
     assert contact_side(model, 0.7, -0.6, 0.0, scale) > 0  # obstacle on the robot's left
     assert contact_side(model, 0.7, 0.6, 0.0, scale) < 0
     assert contact_side(model, 0.0, 0.0, 0.0, scale) == 0.0
+
+
+def test_slopes_collide_where_the_body_rests_on_them_or_per_cell():
+    _, flat = flat_world()
+    f = flat.f
+    X, _ = cell_centres(f.grid)
+    limit = np.tan(np.radians(husky_defaults().max_slope_deg))
+    f.gx[...] = 0.0
+    f.gx[X > 1.0] = 0.9 * limit  # a slope field just within the limit ...
+    f.gx[np.abs(X - 1.1) < 0.05] = 1.05 * limit  # ... whose first column lies 5 % beyond it
+    f.gx[X > 3.0] = 1.3 * limit  # and a steep flank farther on
+    model = PlatformModel("husky", husky_defaults(), f)
+    assert model.steep[np.abs(X - 1.1) < 0.05].all() and not model.obstructed.any()
+    scale = 0.8  # contact patch: 0.79 m x 0.54 m
+    # The front edge on the steep column: a graze per cell, the body still rests on flat ground
+    assert in_collision(model, 0.75, 0.0, 0.0, scale, "cell")
+    assert not in_collision(model, 0.75, 0.0, 0.0, scale, "body")
+    assert not in_collision(model, 2.0, 0.0, 0.0, scale, "body")  # on the slope within the limit
+    assert in_collision(model, 3.6, 0.0, 0.0, scale, "body") and in_collision(model, 3.6, 0.0, 0.0, scale, "cell")
+    assert contact_object(model, np.ones(model.blocked.shape, np.uint8), 3.6, 0.0, 0.0, scale) == "slope or step"
+    with pytest.raises(ValueError, match="slope_contact"):
+        in_collision(model, 0.0, 0.0, 0.0, scale, "wheel")
+    with pytest.raises(ValueError, match="nav.slope_contact"):
+        NavParams(slope_contact="wheel")
 
 
 def test_collisions_are_named_by_what_they_touch():

@@ -9,8 +9,9 @@ Every control period (10 Hz, `NavParams.control_period`):
    limited by the DWA acceleration limits (the wheel controllers' set point is the last command);
 3. collide: after each substep the footprint (`footprint_scale` of length x width, the platform model's
    contact patch) is checked against the world's truth, the platform's `blocked` raster (trees, rocks and
-   other solid objects above max_step, high bushes, steps and slopes beyond the platform) and the world's
-   edge; a collision stops the robot at its last free pose, is counted and starts a recovery;
+   other solid objects above max_step, high bushes, steps; slopes beyond the platform where the body rests
+   on one, `NavParams.slope_contact`) and the world's edge; a collision stops the robot at its last free
+   pose, is counted and starts a recovery;
 4. sense: one OS1 scan from the sensor pose at the start of the period to the pose at its end (mount
    height and pitch on the terrain's roll and pitch, motion distortion), levelled with the start pose;
 5. map: the method's 8 m x 8 m local map at 0.15 m (any object with `predict(points) -> LocalMap`, or
@@ -59,6 +60,7 @@ from gsat.supervision import level_points
 log = logging.getLogger(__name__)
 
 RNG_TRACKING, RNG_LIDAR = 1, 2  # sub-streams of a trial's noise seed
+SLOPE_CONTACTS = ("body", "cell")  # NavParams.slope_contact (see `contact`)
 
 
 @dataclass
@@ -79,6 +81,9 @@ class NavParams:
     goal_tolerance: float = 1.0  # [m] a waypoint is reached this close
     pass_width: float = 1.5  # [m] an intermediate waypoint also counts once passed within this lateral offset
     footprint_scale: float = 0.8  # share of length x width checked for collisions (the model's contact patch)
+    # slopes beyond the platform collide where the body's contact patch rests on one ("body": the mean gradient
+    # under the footprint), or wherever a footprint point touches a too steep cell ("cell"); see `contact`
+    slope_contact: str = "body"
     backoff_distance: float = 0.5  # [m] recovery: reverse this far
     backoff_speed: float = 0.3  # [m/s]
     rotate_angle_deg: float = 60.0  # [deg] recovery: then rotate in place this much
@@ -93,6 +98,8 @@ class NavParams:
     dwa: DWAParams = field(default_factory=DWAParams)
 
     def __post_init__(self) -> None:
+        if self.slope_contact not in SLOPE_CONTACTS:
+            raise ValueError(f"nav.slope_contact={self.slope_contact!r}: expected one of {', '.join(SLOPE_CONTACTS)}")
         if self.unknown not in ("free", "obstacle"):
             raise ValueError(f"nav.unknown={self.unknown!r}: expected 'free' or 'obstacle'")
         if self.substeps < 1 or self.control_period <= 0:
@@ -182,25 +189,44 @@ def footprint_points(cfg: PlatformConfig, x: float, y: float, yaw: float, scale:
     return np.stack([x + c * uu - s * ww, y + s * uu + c * ww], axis=1)
 
 
-def contact(model: PlatformModel, x: float, y: float, yaw: float, scale: float) -> np.ndarray:
-    """Footprint points (P,) bool that touch the truth: blocked cells of the platform or beyond the world's edge."""
+def contact(model: PlatformModel, x: float, y: float, yaw: float, scale: float,
+            slope_contact: str = "body") -> np.ndarray:
+    """Footprint points (P,) bool that touch the truth: blocked cells of the platform or beyond the world's edge.
+
+    Slopes beyond the platform's `max_slope_deg`: with `slope_contact="body"` they count where the body
+    stands on them, when the mean terrain gradient under the footprint's points (the plane the contact patch
+    rests on) is steeper than the limit; its points on too steep cells then touch. With "cell" any point on a
+    cell steeper than the limit touches, so a corner grazing the first cell of a smooth slope field 0.1 deg
+    beyond the limit counts as a collision. Vegetation, steps and objects count per point either way.
+    """
     g = model.f.grid
     pts = footprint_points(model.cfg, x, y, yaw, scale)
     ix, iy = nearest_cell(g, pts)
     outside = (pts[:, 0] < g.x_min) | (pts[:, 0] >= g.x_max) | (pts[:, 1] < g.y_min) | (pts[:, 1] >= g.y_max)
-    return model.blocked[ix, iy] | outside
+    if slope_contact == "cell":
+        return model.blocked[ix, iy] | outside
+    if slope_contact != "body":
+        raise ValueError(f"slope_contact={slope_contact!r}: expected one of {', '.join(SLOPE_CONTACTS)}")
+    hit = model.obstructed[ix, iy] | outside
+    steep = model.steep[ix, iy]
+    if steep.any():  # the mean gradient can exceed the limit only where some cell does
+        tilt = np.hypot(model.f.gx[ix, iy].mean(), model.f.gy[ix, iy].mean())  # tan of the body's slope
+        if tilt > np.tan(np.radians(model.cfg.max_slope_deg)):
+            hit |= steep
+    return hit
 
 
-def in_collision(model: PlatformModel, x: float, y: float, yaw: float, scale: float = 0.8) -> bool:
+def in_collision(model: PlatformModel, x: float, y: float, yaw: float, scale: float = 0.8,
+                 slope_contact: str = "body") -> bool:
     """True when the footprint at a pose touches the truth (see `contact`)."""
-    return bool(contact(model, x, y, yaw, scale).any())
+    return bool(contact(model, x, y, yaw, scale, slope_contact).any())
 
 
 OBSTACLE_CLASSES = (TREE, POLE, VEHICLE, BUILDING, LOG, PERSON, FENCE, BUSH, BARRIER, RUBBLE)  # RELLIS-3D ids
 
 
 def contact_object(model: PlatformModel, classes: np.ndarray | None, x: float, y: float, yaw: float,
-                   scale: float) -> str:
+                   scale: float, slope_contact: str = "body") -> str:
     """What a touching footprint hits: the commonest object class name, else 'slope or step' or 'world edge'.
 
     classes: the world's (nx, ny) RELLIS-3D class raster, or None (a hand-made world: 'obstacle'). A blocked
@@ -210,7 +236,7 @@ def contact_object(model: PlatformModel, classes: np.ndarray | None, x: float, y
 
     g = model.f.grid
     pts = footprint_points(model.cfg, x, y, yaw, scale)
-    hit = contact(model, x, y, yaw, scale)
+    hit = contact(model, x, y, yaw, scale, slope_contact)
     inside = (pts[:, 0] >= g.x_min) & (pts[:, 0] < g.x_max) & (pts[:, 1] >= g.y_min) & (pts[:, 1] < g.y_max)
     if not (hit & inside).any():
         return "world edge" if hit.any() else "none"
@@ -226,10 +252,11 @@ def contact_object(model: PlatformModel, classes: np.ndarray | None, x: float, y
     return "high bush" if top == BUSH else class_name(top)
 
 
-def contact_side(model: PlatformModel, x: float, y: float, yaw: float, scale: float) -> float:
+def contact_side(model: PlatformModel, x: float, y: float, yaw: float, scale: float,
+                 slope_contact: str = "body") -> float:
     """Mean lateral offset [m] of the touching footprint points (> 0: obstacle on the left), 0 when none."""
     pts = footprint_points(model.cfg, x, y, yaw, scale)
-    hit = contact(model, x, y, yaw, scale)
+    hit = contact(model, x, y, yaw, scale, slope_contact)
     if not hit.any():
         return 0.0
     lateral = -np.sin(yaw) * (pts[hit, 0] - x) + np.cos(yaw) * (pts[hit, 1] - y)
@@ -462,7 +489,7 @@ class Navigator:
         reset_method(self.method)  # what a method fused over the last mission's scans is forgotten with its costmap
         timing = {"scan": 0.0, "map": 0.0, "plan": 0.0, "move": 0.0}
         x, y, yaw = (float(v) for v in trial.start)
-        if in_collision(model, x, y, yaw, p.footprint_scale):
+        if in_collision(model, x, y, yaw, p.footprint_scale, p.slope_contact):
             raise ValueError(f"trial {trial.index}: the start pose {trial.start} touches an obstacle")
         t, cmd = 0.0, (0.0, 0.0)
         pose = self.sensor_pose(x, y, yaw, t)
@@ -498,10 +525,10 @@ class Navigator:
             for _ in range(sub):
                 c, s = np.cos(yaw), np.sin(yaw)
                 nxt = (x + (c * meas[0] - s * meas[1]) * dt, y + (s * meas[0] + c * meas[1]) * dt, yaw + meas[2] * dt)
-                if in_collision(model, *nxt, p.footprint_scale):
+                if in_collision(model, *nxt, p.footprint_scale, p.slope_contact):
                     hit = True
-                    side = contact_side(model, *nxt, p.footprint_scale)
-                    touched.append(contact_object(model, classes, *nxt, p.footprint_scale))
+                    side = contact_side(model, *nxt, p.footprint_scale, p.slope_contact)
+                    touched.append(contact_object(model, classes, *nxt, p.footprint_scale, p.slope_contact))
                     break
                 x, y, yaw = nxt
             yaw = float(np.angle(np.exp(1j * yaw)))

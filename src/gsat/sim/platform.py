@@ -134,12 +134,13 @@ class PlatformModel:
             * np.where(factors.surface == PUDDLE, c.puddle_efficiency, 1.0)
         )
         slope = np.hypot(factors.gx, factors.gy)
-        self.blocked = (
+        self.obstructed = (
             (factors.veg_kind == HIGH_BUSH_VEG)
             | ((factors.veg_kind >= LOW_BUSH_VEG) & (factors.veg_height >= c.max_veg_height))
             | (step > c.max_step)
-            | (slope > np.tan(np.radians(c.max_slope_deg)))
-        )  # (nx, ny) bool
+        )  # (nx, ny) bool: blocked whatever the slope (vegetation, steps, solid objects)
+        self.steep = slope > np.tan(np.radians(c.max_slope_deg))  # (nx, ny) bool: steeper than max_slope_deg
+        self.blocked = self.obstructed | self.steep  # (nx, ny) bool
         self.static_eta = np.where(self.blocked, 0.0, eta).astype(np.float32)  # (nx, ny)
 
     def slope_terms(self, gx: np.ndarray, gy: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
