@@ -1,4 +1,5 @@
-"""Time crop + pillarization of the real RELLIS-3D scan on the 24 m and 12 m grids; prints JSON."""
+"""Time crop + pillarization of the real RELLIS-3D scan on the 24 m and 12 m grids (and the ray permeability
+feature, `model.permeability`); prints JSON."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gsat.bev import N_FEATURES, Grid, Pillars, crop_points, pillarize
+from gsat.bev import N_FEATURES, Grid, Pillars, crop_points, pillar_points, pillarize
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_SCAN = REPO.parent / "shared" / "fixtures" / "rellis3d" / "000104.bin"
@@ -77,6 +78,8 @@ def main() -> int:
     ap.add_argument("--scan", type=Path, default=DEFAULT_SCAN, help="KITTI-style .bin (float32 x, y, z, i)")
     ap.add_argument("--repeats", type=int, default=200, help="timed calls per grid (>= 50 recommended)")
     ap.add_argument("--baseline-repeats", type=int, default=30, help="timed calls of the plain numpy version")
+    ap.add_argument("--permeability-repeats", type=int, default=30,
+                    help="timed calls of the compact pillars with and without the ray permeability (0: skip)")
     ap.add_argument("--json", type=Path, default=None, metavar="OUT", help="also write the JSON here")
     args = ap.parse_args()
     if not args.scan.is_file():
@@ -106,6 +109,14 @@ def main() -> int:
         if args.baseline_repeats > 0:
             base = time_ms(lambda grid=grid: straightforward_pillarize(points, grid), args.baseline_repeats, 3)
             entry["straightforward_median_ms"] = base["median_ms"]
+        if args.permeability_repeats > 0:  # every finite return is a ray, whatever the grid
+            plain = time_ms(lambda grid=grid: pillar_points(points, grid), args.permeability_repeats, 3)
+            perm = time_ms(lambda grid=grid: pillar_points(points, grid, permeability=True),
+                           args.permeability_repeats, 3)
+            banded = pillar_points(points, grid, permeability=True).permeability > 0
+            entry["pillar_points_median_ms"] = plain["median_ms"]
+            entry["with_permeability_median_ms"] = perm["median_ms"]
+            entry["pillars_with_a_band"] = int(banded.sum())
         result[name] = entry
     text = json.dumps(result, indent=2)
     print(text)

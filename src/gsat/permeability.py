@@ -48,23 +48,30 @@ def ray_permeability(rays: np.ndarray, cells: np.ndarray, low: np.ndarray, top: 
     if len(band) == 0:
         return perm
 
-    az = np.arctan2(xyz[:, 1], xyz[:, 0])  # (N,) azimuth of each ray [rad]
-    order = np.argsort(az, kind="stable")
-    az_ext = np.concatenate([az[order] - 2 * np.pi, az[order], az[order] + 2 * np.pi])  # (3N,) wraps around
-    rho_ext = np.tile(rho[order].astype(np.float32), 3)  # (3N,) range of each entry's ray [m]
-    slope_ext = np.tile((xyz[order, 2] / rho[order]).astype(np.float32), 3)  # (3N,) its height per metre
+    # A ray passes when it ends beyond the cell and its height at the cell's range, slope * rho_c, is in the band.
+    h = 0.5 * res
+    beyond = (rho_c + h).astype(np.float32)  # (Q,) [m]
+    s_lo = ((low[band] + np.float32(floor)) / rho_c).astype(np.float32)  # (Q,) the band as slopes
+    s_hi = (top[band] / rho_c).astype(np.float32)
+    rho32 = rho.astype(np.float32)
+    slope32 = (xyz[:, 2] / rho).astype(np.float32)  # (N,) height per metre of range of each ray
+    # Rays that pass no cell whatever their azimuth (short ones, ground returns below every band) are dropped.
+    useful = np.flatnonzero((rho32 > beyond.min()) & (slope32 > s_lo.min()) & (slope32 < s_hi.max()))
+    if len(useful) == 0:
+        return perm
+    az = np.arctan2(xyz[useful, 1], xyz[useful, 0])  # (U,) azimuth of each ray [rad]
+    by_az = np.argsort(az)  # ties in any order: each pair is tested on its own
+    order, az_sorted = useful[by_az], az[by_az]  # rays by azimuth
+    az_ext = np.concatenate([az_sorted - 2 * np.pi, az_sorted, az_sorted + 2 * np.pi])  # (3U,) wraps around
+    rho_ext = np.tile(rho32[order], 3)  # (3U,) range of each entry's ray [m]
+    slope_ext = np.tile(slope32[order], 3)
     # Angular extent of each cell: its corners' azimuths about the centre's (a cell off the sensor spans < pi).
     a_c = np.arctan2(yc, xc)  # (Q,)
-    h = 0.5 * res
     corners = np.stack([np.arctan2(yc + dy, xc + dx) for dx in (-h, h) for dy in (-h, h)], axis=1)  # (Q, 4)
     rel = np.angle(np.exp(1j * (corners - a_c[:, None])))  # (Q, 4) wrapped to (-pi, pi]
     start = np.searchsorted(az_ext, a_c + rel.min(axis=1), side="left")  # (Q,) first ray of the run
     count = np.searchsorted(az_ext, a_c + rel.max(axis=1), side="right") - start  # (Q,) rays in the run
 
-    # A ray passes when it ends beyond the cell and its height at the cell's range, slope * rho_c, is in the band.
-    beyond = (rho_c + h).astype(np.float32)  # (Q,) [m]
-    s_lo = ((low[band] + np.float32(floor)) / rho_c).astype(np.float32)  # (Q,) the band as slopes
-    s_hi = (top[band] / rho_c).astype(np.float32)
     passes = np.zeros(len(band), np.int64)
     bounds = np.cumsum(count)
     first = 0
