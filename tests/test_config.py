@@ -97,6 +97,9 @@ def test_shipped_legged_config_changes_only_its_four_settings():
         apply_overrides(Config(), ["model.ground_radius=-0.5"])
     with pytest.raises(ConfigError, match="augment.obstacle_height_min"):
         apply_overrides(Config(), ["augment.obstacles=4", "augment.obstacle_height_min=0.6"])  # above the max
+    with pytest.raises(ConfigError, match="augment.obstacle_bush"):
+        apply_overrides(Config(), ["augment.obstacle_bushes=2", "augment.obstacle_bush_density=0"])
+    assert Config().augment.obstacle_bushes == 0  # off: the paper
     assert Config().loss.split_scale == 1.0  # eq. 9 splits at the radius
     with pytest.raises(ConfigError, match="loss.split_scale"):
         apply_overrides(Config(), ["loss.split_scale=0"])

@@ -115,3 +115,39 @@ def test_synthetic_cells_add_their_own_mean_to_eqs_10_and_12():
     assert torch.isclose(anomaly_loss(sq, s, zeta), torch.tensor(want))
     tau = torch.tensor([0.8, 0.7, 0.3, 0.6])
     assert torch.isclose(regression_loss(tau, target, s), torch.tensor((0.8 - 0.9) ** 2 + 0.3**2 + 0.6**2))
+
+
+def test_ellipsoid_exits_lie_beyond_the_entries():
+    dirs = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    t, which, t_exit = ellipsoid_hits(dirs, np.array([10.0, 10.0]), np.array([[3.0, 0.0, 0.0]]),
+                                      np.array([[0.5, 0.5, 0.5]]), np.zeros(1), exits=True)
+    np.testing.assert_allclose([t[0], t_exit[0]], [2.5, 3.5])  # through the sphere's centre
+    assert which[1] == -1 and np.isinf(t_exit[1])
+
+
+def test_porous_obstacles_stop_part_of_their_rays_inside_and_let_the_rest_pass():
+    grid = Grid.centered(12.0, 12.0, 0.15)
+    pts = flat_scan(n_az=1440, n_el=80)
+    g = np.full(grid.shape, -1.0, np.float32)
+    solid = ObstacleParams(count=3, height_min=0.25, height_max=0.45, width_min=0.5, width_max=0.9)
+    rocks, rock_cells = add_obstacles(pts, g, grid, np.random.default_rng(0), solid)
+    both = ObstacleParams(count=3, height_min=0.25, height_max=0.45, width_min=0.5, width_max=0.9, bushes=2,
+                          bush_height_min=1.0, bush_height_max=1.2, bush_width_min=1.2, bush_width_max=1.4,
+                          bush_density=1.6)
+    out, cells = add_obstacles(pts, g, grid, np.random.default_rng(0), both)
+    assert (cells & rock_cells).sum() == rock_cells.sum() and cells.sum() > rock_cells.sum()  # rocks unchanged
+    bush = np.any(out[:, :3] != rocks[:, :3], axis=1)  # points the bushes moved
+    assert bush.sum() > 50
+    r0, r1 = np.linalg.norm(pts[bush, :3], axis=1), np.linalg.norm(out[bush, :3], axis=1)
+    assert np.all(r1 < r0)  # on their rays, short of their returns
+    h = out[bush, 2] - GROUND
+    assert h.min() >= 0.0 and h.max() <= 1.2 + 1e-3 and h.max() > 0.4  # inside the foliage (rays fall from 1 m)
+    # Some rays pass through the foliage to the ground inside or behind the bush: cells of the bushes hold
+    # returns at the ground as well as foliage points (a solid rock's cells hold only its surface).
+    ix, iy, inside = grid.cell_index(out)
+    flat = np.where(inside, ix * grid.ny + iy, -1)
+    bush_cells = np.unique(flat[bush & inside])
+    on_ground = np.isin(flat, bush_cells) & (np.abs(out[:, 2] - GROUND) < 1e-3)
+    assert on_ground.sum() > 0.2 * bush.sum()
+    again, _ = add_obstacles(pts, g, grid, np.random.default_rng(0), both)
+    np.testing.assert_array_equal(again, out)  # seeded

@@ -138,6 +138,14 @@ class AugmentConfig:
     obstacle_height_max: float = 0.5
     obstacle_width_min: float = 0.3
     obstacle_width_max: float = 1.0
+    # porous synthetic obstacles, vegetation taller than the platform pushes through (cast after the solid
+    # ones, labelled the same): count per scan (0 = off), top height and width ranges [m], extinction [1/m]
+    obstacle_bushes: int = 0
+    obstacle_bush_height_min: float = 0.8
+    obstacle_bush_height_max: float = 1.6
+    obstacle_bush_width_min: float = 0.6
+    obstacle_bush_width_max: float = 1.6
+    obstacle_bush_density: float = 1.6
 
 
 @dataclass
@@ -290,6 +298,11 @@ def _validate(cfg: Config) -> None:
                                and 0 < a.obstacle_width_min <= a.obstacle_width_max):
         raise ConfigError("augment.obstacles must be >= 0, and augment.obstacle_height_min/max and "
                           "obstacle_width_min/max positive ranges (min <= max) [m]")
+    if a.obstacle_bushes < 0 or a.obstacle_bush_density <= 0 or not (
+            0 < a.obstacle_bush_height_min <= a.obstacle_bush_height_max
+            and 0 < a.obstacle_bush_width_min <= a.obstacle_bush_width_max):
+        raise ConfigError("augment.obstacle_bushes must be >= 0, augment.obstacle_bush_density > 0 [1/m], and "
+                          "obstacle_bush_height_min/max and obstacle_bush_width_min/max positive ranges [m]")
     if cfg.loss.split_scale <= 0:
         raise ConfigError("loss.split_scale: must be positive (1: the paper's split at the radius)")
     if cfg.model.backbone_convs < 0 or cfg.model.backbone_dilation < 1:

@@ -1,4 +1,4 @@
-"""Synthetic solid obstacles ray-cast into training scans (an option beyond the paper; off by default).
+"""Synthetic obstacles ray-cast into training scans (an option beyond the paper; off by default).
 
 GSAT learns obstacles only from what the robot never drove over, and the split files an unlabeled cell
 as anomalous only when its latent is already far from the positives. Small solid obstacles (rocks a
@@ -12,6 +12,11 @@ The scan's own rays are cast against it from the sensor at the origin of the lev
 meets the ellipsoid above the ground before its return moves its point onto the surface. So the faces
 get the sensor's real ray density, and the ground behind falls into the obstacle's shadow. No obstacle
 is put on or within `clearance` of a positive cell. Vectorized over points x obstacles.
+
+Porous obstacles (`bushes`, beyond the solid ones): vegetation taller than the platform can push through,
+the same ellipsoids with foliage in place of a surface. A ray that enters one stops at a depth drawn from
+Exp(`bush_density`) [1/m] when that lies before the ellipsoid's exit and before its own return, and passes
+on to its return otherwise, as the simulator's LiDAR treats bushes. Labelled as the solid ones.
 """
 
 from __future__ import annotations
@@ -39,23 +44,35 @@ class ObstacleParams:
     range_max: float = 6.0
     clearance: float = 0.6  # no obstacle centre this close to a positive cell
     flat: float = 0.08  # a candidate ground point's cell spans at most this much height
+    # porous obstacles: vegetation taller than the platform pushes through (cast after the solid ones)
+    bushes: int = 0  # per training scan (0: none)
+    bush_height_min: float = 0.8
+    bush_height_max: float = 1.6
+    bush_width_min: float = 0.6
+    bush_width_max: float = 1.6
+    bush_density: float = 1.6  # [1/m] extinction: a ray stops within depth d of foliage with p = 1 - exp(-k d)
 
 
 def obstacle_params(cfg) -> ObstacleParams | None:
-    """Factory: obstacle parameters from an `AugmentConfig`; None when `obstacles` is 0 (the paper)."""
-    if cfg.obstacles <= 0:
+    """Factory: obstacle parameters from an `AugmentConfig`; None when `obstacles` and `obstacle_bushes` are 0
+    (the paper)."""
+    if cfg.obstacles <= 0 and cfg.obstacle_bushes <= 0:
         return None
     return ObstacleParams(count=int(cfg.obstacles), height_min=cfg.obstacle_height_min,
                           height_max=cfg.obstacle_height_max, width_min=cfg.obstacle_width_min,
-                          width_max=cfg.obstacle_width_max)  # ranges checked with the config (`gsat.config`)
+                          width_max=cfg.obstacle_width_max, bushes=int(cfg.obstacle_bushes),
+                          bush_height_min=cfg.obstacle_bush_height_min, bush_height_max=cfg.obstacle_bush_height_max,
+                          bush_width_min=cfg.obstacle_bush_width_min, bush_width_max=cfg.obstacle_bush_width_max,
+                          bush_density=cfg.obstacle_bush_density)  # ranges checked with the config (`gsat.config`)
 
 
 def ellipsoid_hits(dirs: np.ndarray, reach: np.ndarray, centres: np.ndarray, axes: np.ndarray,
-                   yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                   yaw: np.ndarray, exits: bool = False) -> tuple[np.ndarray, ...]:
     """First entry t (N,) [m] of rays from the origin into any of K yawed ellipsoids, and which (N,).
 
     dirs (N, 3) unit directions, reach (N,) [m]: only entries with 0 < t < reach count (inf / -1 otherwise).
-    centres (K, 3), axes (K, 3) semi-axes, yaw (K,) [rad] about +z.
+    centres (K, 3), axes (K, 3) semi-axes, yaw (K,) [rad] about +z. exits: also the exit t (N,) [m] from
+    that ellipsoid (inf where none is entered).
     """
     c, s = np.cos(yaw), np.sin(yaw)  # (K,)
     o = -centres  # (K, 3) ray origin relative to each centre
@@ -68,12 +85,18 @@ def ellipsoid_hits(dirs: np.ndarray, reach: np.ndarray, centres: np.ndarray, axe
     b = (d_l * o_l[None]).sum(axis=2)
     cc = (o_l * o_l).sum(axis=1) - 1.0  # (K,)
     disc = b * b - a * cc
-    t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a  # (N, K) near root
+    root = np.sqrt(np.maximum(disc, 0.0))
+    t = (-b - root) / a  # (N, K) near root
     ok = (disc > 0) & (t > 0) & (t < reach[:, None])
     t = np.where(ok, t, np.inf)
     which = np.argmin(t, axis=1)
-    t_min = t[np.arange(len(t)), which]
-    return t_min, np.where(np.isfinite(t_min), which, -1)
+    rows = np.arange(len(t))
+    t_min = t[rows, which]
+    entered = np.isfinite(t_min)
+    if not exits:
+        return t_min, np.where(entered, which, -1)
+    t_exit = np.where(entered, ((-b + root) / a)[rows, which], np.inf)  # far root of the entered ellipsoid
+    return t_min, np.where(entered, which, -1), t_exit
 
 
 def cell_min_span(points: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -88,14 +111,15 @@ def cell_min_span(points: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarra
 
 def add_obstacles(points: np.ndarray, supervision: np.ndarray, grid: Grid, rng: np.random.Generator,
                   params: ObstacleParams) -> tuple[np.ndarray, np.ndarray]:
-    """Points (N, C) with `params.count` obstacles cast in (same order), and their cells (nx, ny) bool.
+    """Points (N, C) with `params.count` solid and `params.bushes` porous obstacles cast in (same order; each ray
+    meets the first one it enters), and their cells (nx, ny) bool.
 
     points: levelled, sensor-centred frame (the sensor at the origin); supervision: G (nx, ny), >= 0 on
     positive cells. Fewer obstacles (or none) when the scan has fewer candidate ground points.
     """
     out = np.array(points, dtype=np.float32, copy=True)
     cells = np.zeros(grid.shape, dtype=bool)
-    if params.count <= 0 or len(points) == 0:
+    if (params.count <= 0 and params.bushes <= 0) or len(points) == 0:
         return out, cells
     xyz = out[:, :3].astype(np.float64)
     cell, lo, span = cell_min_span(out, grid)
@@ -112,15 +136,26 @@ def add_obstacles(points: np.ndarray, supervision: np.ndarray, grid: Grid, rng: 
     c0 = np.maximum(cell, 0)
     keep &= safe[c0] & (span[c0] <= params.flat) & (out[:, 2] <= lo[c0] + 0.02)
     cand = np.flatnonzero(keep)
-    k_obs = min(params.count, len(cand))
+    k_solid = min(params.count, len(cand))
+    pick = rng.choice(cand, size=k_solid, replace=False) if k_solid else np.zeros(0, np.int64)
+    width = rng.uniform(params.width_min, params.width_max, k_solid)
+    height = rng.uniform(params.height_min, params.height_max, k_solid)  # top above the ground
+    sink = rng.uniform(0.1, 0.4, k_solid)  # the centre lies this share of the vertical semi-axis below the ground
+    yaw = rng.uniform(0.0, 2.0 * np.pi, k_solid)
+    aspect = rng.uniform(0.6, 1.0, k_solid)
+    if params.bushes > 0:  # drawn after the solid ones: their streams do not depend on the bushes
+        rest = np.setdiff1d(cand, pick)
+        k_bush = min(params.bushes, len(rest))
+        pick = np.concatenate([pick, rng.choice(rest, size=k_bush, replace=False) if k_bush else pick[:0]])
+        width = np.concatenate([width, rng.uniform(params.bush_width_min, params.bush_width_max, k_bush)])
+        height = np.concatenate([height, rng.uniform(params.bush_height_min, params.bush_height_max, k_bush)])
+        sink = np.concatenate([sink, rng.uniform(0.1, 0.4, k_bush)])
+        yaw = np.concatenate([yaw, rng.uniform(0.0, 2.0 * np.pi, k_bush)])
+        aspect = np.concatenate([aspect, rng.uniform(0.6, 1.0, k_bush)])
+    k_obs = len(pick)
     if k_obs == 0:
         return out, cells
-    pick = rng.choice(cand, size=k_obs, replace=False)
-    width = rng.uniform(params.width_min, params.width_max, k_obs)
-    height = rng.uniform(params.height_min, params.height_max, k_obs)  # top above the ground
-    sink = rng.uniform(0.1, 0.4, k_obs)  # the centre lies this share of the vertical semi-axis below the ground
-    yaw = rng.uniform(0.0, 2.0 * np.pi, k_obs)
-    aspect = rng.uniform(0.6, 1.0, k_obs)
+    porous = np.arange(k_obs) >= k_solid  # (K,)
     axes = np.stack([0.5 * width, 0.5 * width * aspect, height / (1.0 - sink)], axis=1)  # (K, 3)
     ground = xyz[pick, 2]
     centres = np.stack([xyz[pick, 0], xyz[pick, 1], ground + height - axes[:, 2]], axis=1)
@@ -131,9 +166,16 @@ def add_obstacles(points: np.ndarray, supervision: np.ndarray, grid: Grid, rng: 
     near_ray = np.flatnonzero(((cross <= axes[None, :, 0]) & ahead).any(axis=1))
     reach = np.linalg.norm(xyz[near_ray], axis=1)  # (n,)
     dirs = xyz[near_ray] / np.maximum(reach, 1e-9)[:, None]
-    t, which = ellipsoid_hits(dirs, reach, centres, axes, yaw)
+    t, which, t_exit = ellipsoid_hits(dirs, reach, centres, axes, yaw, exits=True)
     ok = which >= 0
     ok[ok] &= (dirs[ok, 2] * t[ok]) >= ground[which[ok]] - 0.02  # above the obstacle's ground
+    if porous.any():  # foliage: a ray stops at an exponential depth, or passes on to its own return
+        depth = rng.standard_exponential(len(t)) / params.bush_density  # (n,) [m]
+        soft = ok & porous[np.maximum(which, 0)]
+        stop = t + depth
+        stops = soft & (stop < np.minimum(t_exit, reach)) & (dirs[:, 2] * stop >= ground[np.maximum(which, 0)])
+        t = np.where(soft, stop, t)
+        ok &= ~soft | stops
     hit = near_ray[ok]
     out[hit, :3] = (dirs[ok] * t[ok, None]).astype(np.float32)
     # labelled cells: those with a surface point, and those whose centre the ground footprint covers
