@@ -74,6 +74,17 @@ def test_bad_file_names_file(tmp_path):
         config_from_dict({"train": 3})
 
 
+def test_shipped_husky_nav_config_changes_only_its_four_settings():
+    from pathlib import Path
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "husky-nav.yaml")
+    assert (cfg.loss.split_scale, cfg.loss.synthetic_weight, cfg.model.permeability, cfg.augment.obstacles) == (
+        1.45, 0.3, True, 4)
+    reset = apply_overrides(cfg, ["loss.split_scale=1", "loss.synthetic_weight=1", "model.permeability=false",
+                                  "augment.obstacles=0"])
+    assert reset == Config()
+
+
 def test_shipped_legged_config_changes_only_its_four_settings():
     from pathlib import Path
 
