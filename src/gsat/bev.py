@@ -15,15 +15,18 @@ _BLAS_ROWS = 12288  # rows per sgemm call: 7 * 12288 * 3 <= 65536 * 4, OpenBLAS'
 _SPREAD = np.array([[1, 0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 1, 0, 0], [0, 0, 1, 0, 0, 1, 0]], dtype=np.float32)
 
 
+@lru_cache(maxsize=4)
 def feature_spread(ground: bool = False, permeability: bool = False) -> np.ndarray:
     """(3, F) float32 spreading a point's [x_l, y_l, z] to its feature columns (the rest are per-pillar terms).
 
     Columns: eq. 4's 7; then z - ground (z spread, the ground subtracted per pillar) with `ground`; then the
-    pillar's ray permeability (a per-pillar constant, nothing spread) with `permeability`.
+    pillar's ray permeability (a per-pillar constant, nothing spread) with `permeability`. Read-only, cached.
     """
     cols = [_SPREAD] + ([np.float32([[0], [0], [1]])] if ground else []) + ([np.zeros((3, 1), np.float32)]
                                                                           if permeability else [])
-    return np.ascontiguousarray(np.concatenate(cols, axis=1))
+    spread = np.ascontiguousarray(np.concatenate(cols, axis=1))
+    spread.setflags(write=False)
+    return spread
 
 
 def n_point_features(ground_radius: float, permeability: bool = False) -> int:

@@ -142,7 +142,7 @@ class FusedGSATNet(nn.Module):
         # With the feature z - ground: + w_g z per point and w_g (-ground) per pillar; the permeability is a
         # per-pillar constant (`gsat.bev.feature_spread`).
         w = self.point_linear.weight.detach()  # (C, F)
-        spread = torch.from_numpy(feature_spread(net.ground_feature, net.permeability_feature)).to(w)  # (3, F)
+        spread = torch.tensor(feature_spread(net.ground_feature, net.permeability_feature)).to(w)  # (3, F)
         per_point = w @ spread.t()  # (C, 3): W_p + W_c (+ w_g on z)
         self.register_buffer("point_weight_t", per_point.t().contiguous())  # (3, C) per point
         self.register_buffer("pillar_weight_t", w[:, 3:].t().contiguous())  # (4..6, C) on `pillar_terms`

@@ -40,8 +40,8 @@ def ray_permeability(rays: np.ndarray, cells: np.ndarray, low: np.ndarray, top: 
         return perm
     res = grid.resolution
     ix, iy = np.divmod(cells[band].astype(np.int64), grid.ny)
-    xc = grid.x_min + (ix + 0.5) * res  # (Q,) cell centres [m]
-    yc = grid.y_min + (iy + 0.5) * res
+    cx, cy = grid.cell_centers()
+    xc, yc = cx[ix].astype(np.float64), cy[iy].astype(np.float64)  # (Q,) cell centres [m]
     rho_c = np.hypot(xc, yc)
     away = rho_c > res  # the sensor's own cell and its neighbours see every ray: left at 0
     band, xc, yc, rho_c = band[away], xc[away], yc[away], rho_c[away]
@@ -85,6 +85,5 @@ def ray_permeability(rays: np.ndarray, cells: np.ndarray, low: np.ndarray, top: 
         through &= slope < s_hi[first:last][cell]
         passes[first:last] = np.bincount(cell[through], minlength=last - first)
         first = last
-    ends_b = ends[band]
-    perm[band] = passes / np.maximum(passes + ends_b, 1)
+    perm[band] = passes / np.maximum(passes + ends[band], 1)
     return perm

@@ -94,8 +94,9 @@ class GSATNet(nn.Module):
         super().__init__()
         # The feature layout (`gsat.bev.feature_spread`): eq. 4's 7, then z - ground, then the permeability.
         self.permeability_feature = bool(permeability)
-        self.ground_feature = in_features - N_FEATURES - self.permeability_feature == 1
-        if in_features - N_FEATURES - self.permeability_feature not in (0, 1):
+        ground = in_features - N_FEATURES - self.permeability_feature  # 1 with z - ground, else 0
+        self.ground_feature = ground == 1
+        if ground not in (0, 1):
             raise ValueError(f"in_features {in_features}: 7 (eq. 4), + 1 with the ground height, + 1 with "
                              f"the permeability (permeability={permeability})")
         if cell_skip not in CELL_SKIPS:
