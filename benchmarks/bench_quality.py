@@ -4,7 +4,8 @@ Simulates `--frames` scans per route for each platform (world seed 7, route seed
 with the platform's shipped settings (`gsat.config.platform_config`: the defaults, those of
 configs/legged.yaml for the legged platform) for `--epochs` (best.pt by validation F1 on the third route,
 `train.select`, as the paper selects its model on the evaluation set), then scores best.pt against the semantic
-labels and the platform's ground truth (and last.pt against the platform truth, as the demo's maps use it), and
+labels and the platform's ground truth (and last.pt against the platform truth, as the demo's maps use it, and
+average.pt alike when `--set train.average_epochs=N` writes one), and
 DEM-Trav (platform preset) against both on the same cells; finally last.pt's and DEM-Trav's maps fused along the
 third route in the 8.1 m mapping window, against the platform truth (`*_fused_map_*`). `all_traversable_*_f1`:
 the F1 of calling every scored cell traversable, on the same cells (the base rate). Not a timed test: it takes
@@ -90,6 +91,15 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
     for method, name in (("gsat", "gsat_last"), ("dem-trav", "dem-trav")):
         res.update({f"{name}_fused_map_{k}": fused[method][k] for k in ("precision", "recall", "f1", "cells")})
     res["all_traversable_fused_map_f1"] = all_traversable_f1(fused["gsat"])  # the cells both maps observed
+    if (run / "average.pt").is_file():  # train.average_epochs: the averaged weights, scored as last.pt is
+        for key, extra in (("platform", []), ("platform_map", window)):
+            r = evaluate(run / "average.pt", data, ["02"], gt="platform", cache=run / "cache", progress=False,
+                         overrides=[*overrides, *extra])
+            res.update({f"gsat_average_{key}_{k}": r[k] for k in KEYS})
+        scores = compare_dataset(DatasetSpec(platform, run / "cache", ["02"], gsat=run / "average.pt"), map_cfg,
+                                 progress=False)
+        r = scores.methods["gsat"].fused.result()
+        res.update({f"gsat_average_fused_map_{k}": r[k] for k in ("precision", "recall", "f1", "cells")})
     return res
 
 

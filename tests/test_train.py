@@ -130,6 +130,41 @@ def test_run_directory_and_checkpoint_contents(cache, tmp_path):
     assert yaml.safe_load((run / "config.yaml").read_text())["train"]["seed"] == 7
 
 
+def test_average_pt_holds_the_mean_of_the_last_epochs_with_its_own_hypersphere_and_resumes_exactly(cache, tmp_path):
+    def cfg():
+        return tiny_cfg(average_epochs=2)
+
+    summary = train(cache, ["00"], ["01"], tmp_path / "straight", cfg(), device="cpu", epochs=3, progress=False)
+    killed = tmp_path / "killed"  # 2 epochs (its window: epochs 0-1), then resumed to 3 (window 1-2)
+    train(cache, ["00"], ["01"], killed, cfg(), device="cpu", epochs=2, progress=False)
+    epoch1 = load_checkpoint(killed / "last.pt")
+    train(cache, ["00"], ["01"], killed, cfg(), device="cpu", epochs=3, resume=True, progress=False)
+    avg, last = load_checkpoint(tmp_path / "straight" / "average.pt"), load_checkpoint(tmp_path / "straight" / "last.pt")
+    assert _same_weights(avg["model"], load_checkpoint(killed / "average.pt")["model"])
+    assert avg["metrics"]["averaged_epochs"] == [1, 2] and summary["average"]["averaged_epochs"] == [1, 2]
+    assert avg["optimizer"] is None and "val_f1" in avg["metrics"] and avg["radius"] == 1.0
+    net, sphere = model_from_checkpoint(avg)
+    rescaled = {n for n, p in net.named_parameters() if any(p is q for q in net.head.encoder[-1].parameters())}
+    for name, _ in net.named_parameters():
+        mean = (epoch1["model"][name] + last["model"][name]) / 2
+        if name in rescaled:  # the latent's unit is the averaged network's own radius: a common factor
+            ratio = avg["model"][name] / mean
+            assert torch.allclose(ratio, ratio.flatten()[0].expand_as(ratio), rtol=1e-4), name
+        else:
+            assert torch.allclose(avg["model"][name], mean, atol=1e-6), name
+    # its BN statistics are its own (recalibrated), not those of the last epoch
+    bn = next(n for n in avg["model"] if n.endswith("running_mean"))
+    assert not torch.equal(avg["model"][bn], last["model"][bn])
+    # the centre is the averaged network's mean positive latent
+    ds = SampleDataset(cache, ["00"], sample_params(cfg(), model_grid(cfg()), train=False, labels=False))
+    check = Hypersphere(sphere.latent_dim)
+    hypersphere_pass(net, make_loader(ds, range(len(ds)), 4, 0, torch.device("cpu")), check, 0, False,
+                     torch.device("cpu"), DistInfo())
+    assert torch.allclose(check.center, sphere.center, atol=1e-5) and abs(check.radius - 1.0) < 1e-4
+    no_avg = train(cache, ["00"], [], tmp_path / "off", tiny_cfg(), device="cpu", epochs=1, progress=False)
+    assert "average" not in no_avg and not (tmp_path / "off" / "average.pt").exists()
+
+
 def test_selection_score_follows_train_select():
     from gsat.train import selection_score
 

@@ -169,6 +169,10 @@ class TrainConfig:
     # "tau_f1" of the traversability head (tau >= 0.5, what maps use), or "min_f1", the smaller of the two:
     # a checkpoint is best when both its outputs are (the split can be good before the tau head is trained)
     select: str = "min_f1"
+    # weight averaging (SWA, Izmailov et al. 2018): the mean of the weights at the end of each of the last N
+    # epochs, its BN statistics recalibrated and its hypersphere estimated afresh, written as RUN/average.pt
+    # (0 = off); the end-of-epoch weights swing from epoch to epoch while the validation F1 barely moves
+    average_epochs: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N
 
 
@@ -311,6 +315,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("model.ground_radius: must be >= 0 [m] (0: the paper's 7 point features)")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 0:
         raise ConfigError("train.batch_size must be >= 1 and train.epochs >= 0")
+    if cfg.train.average_epochs < 0:
+        raise ConfigError(f"train.average_epochs must be >= 0 (0 = off), got {cfg.train.average_epochs}")
     if not 0.0 <= cfg.hypersphere.radius_momentum <= 1.0:
         raise ConfigError("hypersphere.radius_momentum: must lie in [0, 1]")
     if cfg.hypersphere.center_every < 1:

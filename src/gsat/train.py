@@ -8,6 +8,8 @@
         validate (eval mode, no augmentation): losses, and when labels exist precision/recall/F1/AUROC of the
             split (d <= r) and of the tau head (tau >= 0.5)
         RUN/metrics.jsonl += one line; RUN/last.pt; RUN/best.pt when the `train.select` F1 (or loss) improved
+    train.average_epochs = N > 0: the mean of the last N end-of-epoch weights, BN recalibrated, a fresh
+        hypersphere (centre, radius = mean positive distance, unit-radius rescale), validated -> RUN/average.pt
 
 Run directory: config.yaml (the exact config), metrics.jsonl (one JSON object per epoch), last.pt,
 best.pt (checkpoint dict: model, optimizer, scheduler, scaler, epoch, hypersphere (centre, radius), RNG
@@ -74,10 +76,11 @@ from gsat.hypersphere import Hypersphere, SphereStats, hypersphere_params, laten
 from gsat.losses import LossParams, gsat_loss, loss_params
 from gsat.metrics import BinaryAccumulator
 from gsat.model import GSATNet, build_model
+from gsat.weight_average import WeightAverage
 
 log = logging.getLogger(__name__)
 
-CONFIG_FILE, METRICS_FILE, LAST, BEST = "config.yaml", "metrics.jsonl", "last.pt", "best.pt"
+CONFIG_FILE, METRICS_FILE, LAST, BEST, AVERAGE = "config.yaml", "metrics.jsonl", "last.pt", "best.pt", "average.pt"
 TERMS = ("loss", "anom", "recon", "reg")
 RUNTIME_KEYS = ("workers", "device", "epochs")  # train settings that --resume takes from the caller
 
@@ -275,13 +278,13 @@ def set_numpy_rng_state(state: dict) -> None:
 
 
 def make_checkpoint(net: GSATNet, optimizer, scaler, sphere: Hypersphere, epoch: int, cfg: Config, grid,
-                    best: dict, metrics: dict) -> dict:
+                    best: dict, metrics: dict, average: dict | None = None) -> dict:
     """Everything needed to resume or to evaluate: model, optimizer, scaler, epoch, hypersphere, RNG, config."""
     return {
         "model": net.state_dict(),
-        "optimizer": optimizer.state_dict(),
+        "optimizer": None if optimizer is None else optimizer.state_dict(),  # None: not a point to resume from
         "scheduler": None,  # constant learning rate (paper)
-        "scaler": scaler.state_dict() if scaler.is_enabled() else None,
+        "scaler": scaler.state_dict() if scaler is not None and scaler.is_enabled() else None,
         "epoch": int(epoch),  # 0-based index of the last completed epoch
         "hypersphere": sphere.state_dict(),
         "center": None if sphere.center is None else sphere.center.clone(),  # (L,) of these weights
@@ -294,6 +297,7 @@ def make_checkpoint(net: GSATNet, optimizer, scaler, sphere: Hypersphere, epoch:
         "grid": asdict(grid),
         "best": dict(best),
         "metrics": dict(metrics),
+        "average": average,  # WeightAverage.state_dict() while train.average_epochs averages, else None
     }
 
 
@@ -533,6 +537,39 @@ def validate(net, loader: DataLoader, sphere: Hypersphere, lp: LossParams, devic
     return out
 
 
+def write_average(net: GSATNet, averager: WeightAverage, plain_loader: DataLoader, val_loader: DataLoader | None,
+                  cfg: Config, grid, best: dict, lp: LossParams, window, dev: torch.device, info: DistInfo,
+                  run: Path) -> dict:
+    """RUN/average.pt: the averaged weights, BN recalibrated, a fresh hypersphere, validated; its metrics.
+
+    The centre is the mean positive latent of the averaged network and the radius the mean positive
+    distance to it (no EMA: there is no earlier radius of these weights), then rescaled to 1 like every
+    epoch's. Every rank computes it (BN and hypersphere statistics are reduced); rank 0 validates and writes.
+    """
+    t0 = time.perf_counter()
+    avg_net = averager.averaged_copy(net)
+    calibrate_batch_norm(avg_net, plain_loader, lp.include_empty, dev, info)
+    sphere = Hypersphere.from_params(hypersphere_params(cfg.hypersphere), cfg.model.latent_dim)
+    epoch = cfg.train.epochs - 1  # the checkpoint stands for the end of training
+    hypersphere_pass(avg_net, plain_loader, sphere, epoch + 1, lp.include_empty, dev, info)
+    radius_raw = float(sphere.radius)
+    if cfg.hypersphere.unit_radius:
+        rescale_latent(avg_net.head, sphere)
+    metrics = {"epoch": epoch, "averaged_epochs": list(averager.epochs), "radius": float(sphere.radius),
+               "radius_raw": radius_raw, "center_norm": float(sphere.center.norm())}
+    if info.main:
+        if val_loader is not None:
+            metrics.update(validate(avg_net, val_loader, sphere, lp, dev, window, cfg.evaluation.tau_threshold))
+        metrics["time_average_s"] = time.perf_counter() - t0
+        state = make_checkpoint(avg_net, None, None, sphere, epoch, cfg, grid, best, metrics,
+                                {"epochs": averager.epochs})  # the mean is the model itself
+        atomic_torch_save(state, run / AVERAGE)
+        log.info("average of epochs %s: r %.4f (raw)%s -> %s", ",".join(str(e + 1) for e in averager.epochs),
+                 radius_raw, f"  val F1 {metrics['val_f1']:.4f} (tau head {metrics['val_tau_f1']:.4f})"
+                 if "val_f1" in metrics else "", run / AVERAGE)
+    return metrics
+
+
 # ----------------------------------------------------------------------------- training
 
 
@@ -627,6 +664,7 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
     lp = loss_params(cfg.loss)
     select_key = SELECTION_KEYS[tc.select]
     start, best = 0, {"metric": select_key if val_loader is not None else "train_loss", "value": None, "epoch": -1}
+    averager = WeightAverage()  # end-of-epoch weights of the last train.average_epochs epochs (snapshots)
     if ckpt is not None:
         if grid_from_dict(ckpt["grid"]) != grid:
             raise ConfigError(f"{run / LAST}: trained on grid {ckpt['grid']}, config gives {asdict(grid)}")
@@ -638,6 +676,9 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         torch.set_rng_state(ckpt["rng"]["torch"])
         set_numpy_rng_state(ckpt["rng"]["numpy"])
         start, best = int(ckpt["epoch"]) + 1, dict(ckpt["best"])
+        if ckpt.get("average"):
+            averager.load_state_dict(ckpt["average"])
+            averager.keep_from(tc.epochs - tc.average_epochs)  # --epochs may have moved the window
         log.info("resuming %s after epoch %d of %d", run, start - 1, tc.epochs)
     model = net
     if info.world > 1:
@@ -694,6 +735,8 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         t2 = time.perf_counter()
         # 2. hypersphere on the non-augmented training set: centre every k epochs, radius every epoch
         center_updated, radius_raw = sphere_update(epoch + 1)
+        if tc.average_epochs and epoch >= tc.epochs - tc.average_epochs:
+            averager.add(net, epoch)  # the weights last.pt of this epoch holds (after the rescale)
         t3 = time.perf_counter()
         # 3. validation (rank 0) with the hypersphere of these weights, and the epoch record
         metrics = {"epoch": epoch, "radius": float(sphere.radius), "radius_raw": radius_raw,
@@ -720,7 +763,8 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
             improved = best["value"] is None or score > best["value"]
             if improved:
                 best.update(value=float(score), epoch=epoch)
-            state = make_checkpoint(net, optimizer, scaler, sphere, epoch, cfg, grid, best, metrics)
+            state = make_checkpoint(net, optimizer, scaler, sphere, epoch, cfg, grid, best, metrics,
+                                    averager.state_dict() if averager.snapshots else None)
             atomic_torch_save(state, run / LAST)
             if improved:
                 atomic_torch_save(state, run / BEST)
@@ -733,8 +777,13 @@ def train_loop(data, train_seqs, val_seqs, run: Path, cfg: Config, info: DistInf
         barrier(info)
         completed = epoch + 1
 
+    average = None
+    if averager.snapshots and completed == tc.epochs:
+        average = write_average(net, averager, plain_loader, val_loader, cfg, grid, best, lp, window, dev, info, run)
     summary = {"run": str(run), "epochs": tc.epochs, "completed": completed, "best": best, "last": metrics,
                "world_size": info.world, "device": str(dev), "initial_sphere": initial_sphere}
+    if average is not None:
+        summary["average"] = average
     if info.main:
         atomic_write_text(run / "summary.json", json.dumps(json_ready(summary), indent=2, default=float) + "\n")
     return summary
