@@ -115,8 +115,10 @@ def trained(tmp_path_factory):
     synthetic_drive(data, "01", frames=6, points=2000, extent=5.0, seed=1, heading=-0.4)
     run = root / "run"
     code = main(["train", "--data", str(data), "--train-seqs", "00", "--val-seqs", "01", "--out", str(run),
-                 "--epochs", "2", "--device", "cpu", "--seed", "3", *TINY])
+                 "--epochs", "2", "--device", "cpu", "--seed", "3", "--set", "train.average_epochs=2",
+                 "--json", str(root / "train.json"), *TINY])
     assert code == 0
+    assert json.loads((root / "train.json").read_text())["average_averaged_epochs"] == [0, 1]
     return data, run
 
 
@@ -134,6 +136,9 @@ def test_cli_train_then_evaluate(trained, tmp_path, capsys):
     assert res["tp"] + res["fp"] + res["fn"] + res["tn"] == res["cells"]
     assert res["class_object_cells"] > 0 and res["class_dirt_cells"] > 0  # per-class breakdown
     assert json.loads(capsys.readouterr().out)["f1"] == res["f1"]
+    assert main(["evaluate", "--checkpoint", str(run / "average.pt"), "--data", str(data), "--seqs", "01",
+                 "--json", str(out), *TINY[-4:]]) == 0  # the averaged weights evaluate like any checkpoint
+    assert json.loads(out.read_text())["cells"] == res["cells"]
 
 
 def test_cli_evaluate_platform_ground_truth(trained, tmp_path):

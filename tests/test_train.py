@@ -139,7 +139,8 @@ def test_average_pt_holds_the_mean_of_the_last_epochs_with_its_own_hypersphere_a
     train(cache, ["00"], ["01"], killed, cfg(), device="cpu", epochs=2, progress=False)
     epoch1 = load_checkpoint(killed / "last.pt")
     train(cache, ["00"], ["01"], killed, cfg(), device="cpu", epochs=3, resume=True, progress=False)
-    avg, last = load_checkpoint(tmp_path / "straight" / "average.pt"), load_checkpoint(tmp_path / "straight" / "last.pt")
+    straight = tmp_path / "straight"
+    avg, last = load_checkpoint(straight / "average.pt"), load_checkpoint(straight / "last.pt")
     assert _same_weights(avg["model"], load_checkpoint(killed / "average.pt")["model"])
     assert avg["metrics"]["averaged_epochs"] == [1, 2] and summary["average"]["averaged_epochs"] == [1, 2]
     assert avg["optimizer"] is None and "val_f1" in avg["metrics"] and avg["radius"] == 1.0

@@ -168,7 +168,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_train(args) -> int:
-    """Train GSAT into a run directory (config.yaml, metrics.jsonl, last.pt, best.pt, curves.png)."""
+    """Train GSAT into a run directory (config.yaml, metrics.jsonl, last.pt, best.pt, [average.pt,] curves.png)."""
     import os
 
     from gsat.evaluate import json_ready
@@ -183,6 +183,7 @@ def cmd_train(args) -> int:
     print(json.dumps(json_ready(summary), indent=2, default=float))
     flat = {k: v for k, v in summary.items() if not isinstance(v, dict)}
     flat |= {f"best_{k}": v for k, v in summary["best"].items()} | summary["last"]
+    flat |= {f"average_{k}": v for k, v in summary.get("average", {}).items()}  # train.average_epochs
     _write_json(args.json, json_ready(flat))
     return 0
 
