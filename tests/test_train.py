@@ -351,7 +351,8 @@ def test_two_process_ddp_on_gloo_matches_the_single_process_hypersphere(cache, t
            "--val-seqs", "01", "--out", str(run), "--epochs", "1", "--device", "cpu",
            "--set", "grid.length_x=6", "--set", "grid.length_y=6", "--set", "train.batch_size=4",
            "--set", "train.workers=0", "--set", "train.threads=1", "--set", "evaluation.length_x=6",
-           "--set", "evaluation.length_y=6", "--set", "hypersphere.calibrate_bn=false"]
+           "--set", "evaluation.length_y=6", "--set", "hypersphere.calibrate_bn=false",
+           "--set", "train.average_epochs=1"]  # the average's BN and hypersphere passes reduce over ranks too
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -359,6 +360,7 @@ def test_two_process_ddp_on_gloo_matches_the_single_process_hypersphere(cache, t
     assert row["train_samples"] == 12  # 6 per rank, summed over ranks
     summary = json.loads((run / "summary.json").read_text())
     assert summary["world_size"] == 2
+    assert summary["average"]["averaged_epochs"] == [0] and model_from_checkpoint(load_checkpoint(run / "average.pt"))
     # The epoch-0 hypersphere comes from the initial weights: reduced over both shards it equals one process's.
     # (BN calibration off: its running averages depend on how the samples are split into batches)
     cfg = tiny_cfg()

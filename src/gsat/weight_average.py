@@ -29,10 +29,9 @@ class WeightAverage:
     def add(self, net: torch.nn.Module, epoch: int) -> None:
         """Keep a copy of the network's current parameters as the snapshot of `epoch`."""
         params = {name: p.detach().float().cpu().clone() for name, p in net.named_parameters()}
-        for other in self.snapshots.values():
-            if set(other) != set(params):
-                raise ValueError("WeightAverage.add: the network's parameters differ from the snapshots held")
-            break
+        held = next(iter(self.snapshots.values()), None)
+        if held is not None and set(held) != set(params):
+            raise ValueError("WeightAverage.add: the network's parameters differ from the snapshots held")
         self.snapshots[int(epoch)] = params
 
     def keep_from(self, first_epoch: int) -> None:
