@@ -452,3 +452,21 @@ def test_cli_prepare_trains_the_models_then_runs_or_stops(tmp_path, monkeypatch,
                  "--train-set", "loss.unlabeled_mean=unlabeled"]) == 0
     assert calls["prepare"][1]["cfg"].loss.unlabeled_mean == "unlabeled"
     assert main(["navigate", "--prepare", "--models", models, "--trials", "0", "--train-set", "loss.bogus=1"]) == 2
+
+
+def test_set_nav_keys_reach_the_closed_loop_and_bad_ones_are_named(capsys):
+    from gsat.cli import main
+    from gsat.navigate import split_nav_overrides
+
+    world, params = split_nav_overrides(["nav.slope_contact=cell", "nav.obstacle_threshold=1", "objects.rocks=3",
+                                         "nav.dwa.v_max=0.8"])
+    assert world == ["objects.rocks=3"]
+    assert params.slope_contact == "cell" and params.obstacle_threshold == 1.0 and params.dwa.v_max == 0.8
+    assert NavParams().dwa.v_max == 1.0  # the defaults untouched
+    for bad, words in (("nav.slope_contact=wheel", "expected one of"), ("nav.speed=2", "NavParams"),
+                       ("nav.substeps=fast", "of type int"), ("nav.dwa.nope=1", "DWAParams"),
+                       ("nav.dwa.v_max.x=1", "nav.dwa.KEY")):
+        with pytest.raises(ValueError, match=words):
+            split_nav_overrides([bad])
+    assert main(["navigate", "--method", "blind", "--set", "nav.speed=2"]) == 2
+    assert "nav.speed" in capsys.readouterr().err

@@ -353,7 +353,7 @@ def cmd_bench(args) -> int:
 
 def cmd_navigate(args) -> int:
     """Closed-loop DWA navigation benchmark in the simulator (paper Table III); --prepare trains the models first."""
-    from gsat.navigate import TrialParams, navigate, prepare_nav_models
+    from gsat.navigate import TrialParams, navigate, prepare_nav_models, split_nav_overrides
 
     if args.prepare:
         if not args.models:
@@ -371,9 +371,11 @@ def cmd_navigate(args) -> int:
     if args.trials < 1:
         raise CommandError(f"--trials {args.trials}: needs at least 1 trial (0 only with --prepare: prepare and stop)")
     try:
+        world_set, params = split_nav_overrides(args.set)  # nav.KEY=VALUE: the closed loop's NavParams
         result = navigate(method="all" if args.all else args.method, checkpoint=args.checkpoint,
                           lesta_checkpoint=args.lesta_checkpoint, world_seed=args.world_seed, trials=args.trials,
-                          json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=args.set,
+                          json=args.json, png=args.png, seed=args.seed, models=args.models, overrides=world_set,
+                          params=params,
                           audit=args.audit, trial_params=TrialParams(route=args.route), correct=args.correct,
                           correct_classes=args.correct_classes, baseline_elevation=args.baseline_elevation,
                           trial_cache=args.trial_cache, jobs=args.jobs)
@@ -629,7 +631,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json")
     p.add_argument("--png")
-    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[])
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                   help="nav.KEY=VALUE / nav.dwa.KEY=VALUE: a closed-loop or DWA parameter (e.g. "
+                        "nav.slope_contact=cell); any other SECTION.KEY=VALUE changes the simulated world")
     p.add_argument("--audit", action="store_true",
                    help="also score every local map against the truth, per terrain class and range: the share of "
                         "free cells called obstacles and of blocked cells called free")
