@@ -464,7 +464,7 @@ def test_set_nav_keys_reach_the_closed_loop_and_bad_ones_are_named(capsys):
     assert params.slope_contact == "cell" and params.obstacle_threshold == 1.0 and params.dwa.v_max == 0.8
     assert NavParams().dwa.v_max == 1.0  # the defaults untouched
     for bad, words in (("nav.slope_contact=wheel", "expected one of"), ("nav.speed=2", "NavParams"),
-                       ("nav.substeps=fast", "of type int"), ("nav.dwa.nope=1", "DWAParams"),
+                       ("nav.substeps=fast", "expected an integer"), ("nav.dwa.nope=1", "DWAParams"),
                        ("nav.dwa.v_max.x=1", "nav.dwa.KEY")):
         with pytest.raises(ValueError, match=words):
             split_nav_overrides([bad])

@@ -165,34 +165,28 @@ def nav_world(seed: int, overrides: list[str] | None = None):
 def split_nav_overrides(items: list[str] | None, base: NavParams | None = None) -> tuple[list[str], NavParams]:
     """`--set` items -> (the world's `section.key=value` items, NavParams with the `nav.key=value` ones applied).
 
-    `nav.KEY=VALUE` sets a NavParams field, `nav.dwa.KEY=VALUE` a DWAParams one (values parsed as YAML, of
-    the field's type); anything else is left for the simulated world. ValueError names a bad item.
+    `nav.KEY=VALUE` sets a NavParams field, `nav.dwa.KEY=VALUE` a DWAParams one (values parsed as YAML and
+    checked against the field's type, as `gsat.config` checks a config section); anything else is left for
+    the simulated world. ConfigError (a ValueError) names a bad item.
     """
+    import copy
+
     import yaml
 
-    world, nav, dwa = [], {}, {}
-    base = base or NavParams()
+    from gsat.config import ConfigError, merge_section
+
+    world, params = [], copy.deepcopy(base or NavParams())
     for item in items or []:
         key, sep, text = item.partition("=")
         if not key.startswith("nav."):
             world.append(item)
             continue
         path = key.split(".")[1:]
-        target, fields = (dwa, base.dwa) if path[:1] == ["dwa"] and len(path) == 2 else (nav, base)
-        name = path[-1]
-        known = {f.name for f in dataclasses.fields(fields)} - {"dwa"}
-        if not sep or len(path) > 2 - (target is nav) or name not in known:
-            raise ValueError(f"--set {item!r}: expected nav.KEY=VALUE or nav.dwa.KEY=VALUE with a key of "
-                             f"{'DWAParams' if target is dwa else 'NavParams'} ({', '.join(sorted(known))})")
-        value, default = yaml.safe_load(text), getattr(fields, name)
-        kind = type(default)
-        if kind is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if type(value) is not kind:
-            raise ValueError(f"--set {item!r}: {key} takes a value of type {kind.__name__} (default {default!r})")
-        target[name] = value
-    params = dataclasses.replace(base, **nav, dwa=dataclasses.replace(base.dwa, **dwa))  # __post_init__ checks
-    return world, params
+        if not sep or not (len(path) == 1 or (len(path) == 2 and path[0] == "dwa")):
+            raise ConfigError(f"--set {item!r}: expected nav.KEY=VALUE or nav.dwa.KEY=VALUE")
+        section = params.dwa if len(path) == 2 else params
+        merge_section(section, {path[-1]: yaml.safe_load(text)}, f"--set {key} ({type(section).__name__})")
+    return world, dataclasses.replace(params)  # NavParams.__post_init__ checks the values
 
 
 # ----------------------------------------------------------------------------- trials

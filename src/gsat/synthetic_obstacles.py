@@ -109,6 +109,19 @@ def cell_min_span(points: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarra
     return cell, lo, hi - lo
 
 
+def _draw_shapes(rng: np.random.Generator, cand: np.ndarray, count: int, width: tuple[float, float],
+                 height: tuple[float, float]) -> tuple[np.ndarray, ...]:
+    """Up to `count` obstacles on distinct candidate points: (pick, width, height, sink, yaw, aspect), each (k,).
+
+    height is the top above the ground [m]; sink the share of the vertical semi-axis the centre lies below
+    the ground; aspect the second horizontal semi-axis over the first.
+    """
+    k = min(count, len(cand))
+    pick = rng.choice(cand, size=k, replace=False) if k else np.zeros(0, np.int64)
+    return (pick, rng.uniform(*width, k), rng.uniform(*height, k), rng.uniform(0.1, 0.4, k),
+            rng.uniform(0.0, 2.0 * np.pi, k), rng.uniform(0.6, 1.0, k))
+
+
 def add_obstacles(points: np.ndarray, supervision: np.ndarray, grid: Grid, rng: np.random.Generator,
                   params: ObstacleParams) -> tuple[np.ndarray, np.ndarray]:
     """Points (N, C) with `params.count` solid and `params.bushes` porous obstacles cast in (same order; each ray
@@ -136,22 +149,15 @@ def add_obstacles(points: np.ndarray, supervision: np.ndarray, grid: Grid, rng: 
     c0 = np.maximum(cell, 0)
     keep &= safe[c0] & (span[c0] <= params.flat) & (out[:, 2] <= lo[c0] + 0.02)
     cand = np.flatnonzero(keep)
-    k_solid = min(params.count, len(cand))
-    pick = rng.choice(cand, size=k_solid, replace=False) if k_solid else np.zeros(0, np.int64)
-    width = rng.uniform(params.width_min, params.width_max, k_solid)
-    height = rng.uniform(params.height_min, params.height_max, k_solid)  # top above the ground
-    sink = rng.uniform(0.1, 0.4, k_solid)  # the centre lies this share of the vertical semi-axis below the ground
-    yaw = rng.uniform(0.0, 2.0 * np.pi, k_solid)
-    aspect = rng.uniform(0.6, 1.0, k_solid)
+    shapes = _draw_shapes(rng, cand, params.count, (params.width_min, params.width_max),
+                          (params.height_min, params.height_max))
+    k_solid = len(shapes[0])
     if params.bushes > 0:  # drawn after the solid ones: their streams do not depend on the bushes
-        rest = np.setdiff1d(cand, pick)
-        k_bush = min(params.bushes, len(rest))
-        pick = np.concatenate([pick, rng.choice(rest, size=k_bush, replace=False) if k_bush else pick[:0]])
-        width = np.concatenate([width, rng.uniform(params.bush_width_min, params.bush_width_max, k_bush)])
-        height = np.concatenate([height, rng.uniform(params.bush_height_min, params.bush_height_max, k_bush)])
-        sink = np.concatenate([sink, rng.uniform(0.1, 0.4, k_bush)])
-        yaw = np.concatenate([yaw, rng.uniform(0.0, 2.0 * np.pi, k_bush)])
-        aspect = np.concatenate([aspect, rng.uniform(0.6, 1.0, k_bush)])
+        bushes = _draw_shapes(rng, np.setdiff1d(cand, shapes[0]), params.bushes,
+                              (params.bush_width_min, params.bush_width_max),
+                              (params.bush_height_min, params.bush_height_max))
+        shapes = tuple(np.concatenate([a, b]) for a, b in zip(shapes, bushes, strict=True))
+    pick, width, height, sink, yaw, aspect = shapes
     k_obs = len(pick)
     if k_obs == 0:
         return out, cells
