@@ -25,6 +25,15 @@ def test_map_and_export_cli(tmp_path):
     world, _ = load_map_npz(out / "world.npz")
     assert np.isfinite(world.traversability[world.observed]).all()
     assert (out / "world_nav2.yaml").read_text().count("mode: raw") == 1 and (out / "maps" / "metadata.yaml").is_file()
+    # an ensemble of a model with itself is the model
+    out_ens = tmp_path / "maps_ens"
+    ens = f"{run / 'best.pt'},{run / 'best.pt'}"
+    assert main(["map", "--checkpoint", ens, "--data", str(data), "--seq", "00", "--out", str(out_ens),
+                 "--range", "4"]) == 0
+    world_ens, _ = load_map_npz(out_ens / "world.npz")
+    np.testing.assert_allclose(world_ens.traversability, world.traversability, atol=1e-6, equal_nan=True)
+    assert main(["map", "--backend", "onnx", "--checkpoint", ens, "--data", str(data), "--seq", "00",
+                 "--out", str(tmp_path / "no"), "--range", "4"]) != 0  # ONNX takes one model
     onnx = tmp_path / "g.onnx"
     assert main(["export", "--checkpoint", str(run / "best.pt"), "--out", str(onnx), "--range", "4"]) == 0
     out2 = tmp_path / "maps_onnx"

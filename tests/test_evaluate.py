@@ -141,6 +141,27 @@ def test_cli_train_then_evaluate(trained, tmp_path, capsys):
     assert json.loads(out.read_text())["cells"] == res["cells"]
 
 
+def test_evaluate_an_ensemble_of_checkpoints(trained, tmp_path):
+    import torch
+
+    from gsat.evaluate import evaluate
+
+    data, run = trained
+    one = evaluate(run / "best.pt", data, ["01"], overrides=TINY[-4:][1::2], progress=False)
+    twice = evaluate(f"{run / 'best.pt'},{run / 'best.pt'}", data, ["01"], overrides=TINY[-4:][1::2], progress=False)
+    assert twice["members"] == 2 and one["members"] == 1 and twice["radius"] == 1.0
+    for key in ("precision", "recall", "f1", "auroc", "cells"):  # a model with itself is the model
+        assert twice[key] == pytest.approx(one[key], abs=1e-9), key
+    pair = evaluate(f"{run / 'best.pt'},{run / 'average.pt'}", data, ["01"], gt="semantic",
+                    overrides=TINY[-4:][1::2], progress=False)
+    assert pair["cells"] == one["cells"] and 0.0 <= pair["f1"] <= 1.0
+    ckpt = torch.load(run / "best.pt", weights_only=False)
+    ckpt["config"]["model"]["permeability"] = True  # another input column: not the same pillars
+    torch.save(ckpt, tmp_path / "other.pt")
+    with pytest.raises(DataError, match="pillarizes differently"):
+        evaluate(f"{run / 'best.pt'},{tmp_path / 'other.pt'}", data, ["01"], progress=False)
+
+
 def test_cli_evaluate_platform_ground_truth(trained, tmp_path):
     data, run = trained
     with pytest.raises(DataError, match="world.npz"):

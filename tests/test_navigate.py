@@ -470,3 +470,23 @@ def test_set_nav_keys_reach_the_closed_loop_and_bad_ones_are_named(capsys):
             split_nav_overrides([bad])
     assert main(["navigate", "--method", "blind", "--set", "nav.speed=2"]) == 2
     assert "nav.speed" in capsys.readouterr().err
+
+
+def test_gsat_method_of_several_checkpoints_is_their_ensemble(monkeypatch):
+    from gsat.bench import fresh_predictor
+    from gsat.navigate import make_method, map_grid
+    from gsat.predict import EnsemblePredictor, GSATPredictor
+
+    loaded = []
+
+    def fake_load(cls, path, grid=None, device="cpu", z_range=None):
+        loaded.append((str(path), grid))
+        return fresh_predictor(grid, seed=len(loaded))
+
+    monkeypatch.setattr(GSATPredictor, "from_checkpoint", classmethod(fake_load))
+    one = make_method("gsat", "runs/a/best.pt")
+    assert isinstance(one, GSATPredictor)
+    ens = make_method("gsat", "runs/a/best.pt,runs/b/best.pt")
+    assert isinstance(ens, EnsemblePredictor) and len(ens.members) == 2 and ens.grid == map_grid()
+    assert [p for p, _ in loaded[1:]] == ["runs/a/best.pt", "runs/b/best.pt"]
+    assert all(g == map_grid() for _, g in loaded)  # every member on the benchmark's grid

@@ -87,3 +87,68 @@ def test_fused_lesta_on_one_scan_is_lesta_on_that_scan():
     alone = lesta.predict(scan).traversability
     assert np.isfinite(alone).sum() > 1000
     np.testing.assert_allclose(fused, alone, atol=1e-5, equal_nan=True)
+
+
+def _local_map(tau, normal, anomaly):
+    from gsat.mapping import LocalMap
+
+    grid = Grid.centered(0.3, 0.3, 0.15)  # 2 x 2
+    f = np.float32
+    tau, normal, anomaly = (np.asarray(a, f).reshape(2, 2) for a in (tau, normal, anomaly))
+    known = np.isfinite(tau)
+    return LocalMap(grid, tau, anomaly, normal, np.where(known, 0.1, np.nan).astype(f), known)
+
+
+def test_average_maps_means_tau_and_anomaly_and_votes_normal():
+    from gsat.predict import average_maps
+
+    nan = np.nan
+    a = _local_map([0.2, 0.9, nan, 0.4], [0, 1, nan, 1], [2.0, 0.5, nan, 1.0])
+    b = _local_map([0.6, 0.7, nan, nan], [1, 1, nan, nan], [1.0, 0.3, nan, nan])
+    c = _local_map([0.1, 0.8, nan, 0.8], [0, 0, nan, 0], [3.0, 1.2, nan, 0.6])
+    m = average_maps([a, b, c])
+    np.testing.assert_allclose(m.traversability.ravel(), [0.3, 0.8, nan, 0.6], rtol=1e-6)
+    np.testing.assert_allclose(m.anomaly.ravel(), [2.0, 2.0 / 3.0, nan, 0.8], rtol=1e-6)
+    # normal where the mean d / r is <= 1, whatever the members' own votes (cell 1: 2 of 3 normal, mean 0.67)
+    np.testing.assert_array_equal(m.normal.ravel(), [0.0, 1.0, nan, 1.0])
+    m2 = average_maps([a, _local_map([0.5, 0.5, nan, 0.5], [1, 1, nan, 1], [0.9, 0.9, nan, 1.3])])
+    np.testing.assert_array_equal(m2.normal.ravel(), [0.0, 1.0, nan, 0.0])  # (2.0+0.9)/2, (0.5+0.9)/2, (1+1.3)/2
+    np.testing.assert_array_equal(m.observed.ravel(), [True, True, False, True])
+
+
+def test_ensemble_predictor_is_the_mean_of_its_members():
+    from gsat.bench import fresh_predictor
+    from gsat.export import synthetic_scan
+    from gsat.predict import EnsemblePredictor
+
+    grid = Grid.centered(6.0, 6.0, 0.15)
+    members = [fresh_predictor(grid, seed) for seed in (0, 1, 2)]
+    scan = synthetic_scan(seed=3, n_ground=20_000, max_range=5.0)
+    ens = EnsemblePredictor(members)
+    assert ens.shared  # alike members pillarize the scan once
+    got = ens.predict(scan)
+    maps = [m.predict(scan) for m in members]
+    known = np.isfinite(maps[0].traversability)
+    assert known.sum() > 200 and all((np.isfinite(m.traversability) == known).all() for m in maps)
+    np.testing.assert_allclose(got.traversability[known], np.mean([m.traversability[known] for m in maps], axis=0),
+                               rtol=1e-6)
+    assert np.isnan(got.traversability[~known]).all()
+    spread = np.ptp([m.traversability[known] for m in maps], axis=0)
+    assert spread.max() > 1e-3  # the members differ, so the mean is a real average
+    # members that pillarize differently still average (each pillarizes for itself)
+    members[1].permeability = True
+    assert not EnsemblePredictor(members).shared
+
+
+def test_ensemble_predictor_rejects_mixed_grids_and_one_member():
+    from gsat.bench import fresh_predictor
+    from gsat.predict import EnsemblePredictor, checkpoint_paths
+
+    a, b = fresh_predictor(Grid.centered(6.0, 6.0, 0.15)), fresh_predictor(Grid.centered(4.5, 4.5, 0.15))
+    with pytest.raises(ValueError, match="different grids"):
+        EnsemblePredictor([a, b])
+    with pytest.raises(ValueError, match="at least 2"):
+        EnsemblePredictor([a])
+    assert [p.name for p in checkpoint_paths("runs/a/best.pt, runs/b/best.pt,")] == ["best.pt", "best.pt"]
+    with pytest.raises(ValueError, match="no checkpoint"):
+        checkpoint_paths(" , ")

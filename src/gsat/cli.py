@@ -292,8 +292,11 @@ def cmd_map(args) -> int:
 
         if not args.checkpoint and not args.onnx:
             raise CommandError("--method gsat needs --checkpoint RUN/best.pt (or --onnx MODEL.onnx)")
-        predictor = make_predictor(args.backend, checkpoint=args.checkpoint, onnx_path=args.onnx, grid=grid,
-                                   threads=max(1, args.threads), cache_dir=Path(args.out))
+        try:
+            predictor = make_predictor(args.backend, checkpoint=args.checkpoint, onnx_path=args.onnx, grid=grid,
+                                       threads=max(1, args.threads), cache_dir=Path(args.out))
+        except ValueError as exc:  # a wrong backend / model combination or grid
+            raise CommandError(str(exc)) from exc
     else:
         from gsat.compare import make_baseline_predictor
 
@@ -575,7 +578,8 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="examples: gsat map --checkpoint runs/a/best.pt --data sim/ --seq 02 --out maps/\n"
                               "          gsat map --checkpoint runs/a/best.pt --bag drive1.bag --out maps/",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", help="GSAT RUN/best.pt, or a LeSTA checkpoint with --method lesta")
+    p.add_argument("--checkpoint", help="GSAT RUN/best.pt (several joined by ',': their ensemble, torch backend), "
+                                        "or a LeSTA checkpoint with --method lesta")
     p.add_argument("--onnx", help="an exported ONNX model (with --backend onnx)")
     p.add_argument("--method", choices=["gsat", "dem-trav", "lesta"], default="gsat")
     p.add_argument("--backend", choices=["torch", "onnx"], default="torch")
@@ -623,7 +627,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local goals: straight legs through the low-bush patch that run into rigid obstacles "
                         "(default); planned: the truth's shortest path cut into goals 3 m apart (it leaks the truth)")
     p.add_argument("--all", action="store_true", help="the three methods on the same trials")
-    p.add_argument("--checkpoint", help="GSAT checkpoint (default: from --models)")
+    p.add_argument("--checkpoint", help="GSAT checkpoint (default: from --models); several joined by ',' map "
+                                        "as one ensemble (their mean traversability)")
     p.add_argument("--lesta-checkpoint", help="LeSTA checkpoint (default: from --models)")
     p.add_argument("--models", help="folder written by gsat.navigate.prepare_nav_models")
     p.add_argument("--world-seed", type=int, default=1, help="evaluation world (not the training world)")

@@ -270,18 +270,20 @@ class WindowPredictor:
 
 
 def gsat_window_predictor(checkpoint: Path, window: Grid):
-    """GSAT on its trained grid cropped to the window (as `gsat evaluate`), else directly on the window grid."""
-    from gsat.predict import GSATPredictor
+    """GSAT on its trained grid cropped to the window (as `gsat evaluate`), else directly on the window grid.
+
+    Several checkpoints (paths joined by ','): their `EnsemblePredictor` (on the first one's grid)."""
+    from gsat.predict import gsat_predictor
 
     try:
-        pred = GSATPredictor.from_checkpoint(Path(checkpoint))
+        pred = gsat_predictor(checkpoint, fused=False)
         if abs(pred.grid.resolution - window.resolution) > 1e-9:
             raise ValueError(f"trained at {pred.grid.resolution} m cells, the evaluation window has "
                              f"{window.resolution} m (set --set evaluation.resolution={pred.grid.resolution})")
         try:
             sub, sx, sy = pred.grid.crop(window.x_max - window.x_min, window.y_max - window.y_min)
         except ValueError:  # trained on a smaller grid: fully convolutional, run it on the window
-            return GSATPredictor.from_checkpoint(Path(checkpoint), window)
+            return gsat_predictor(checkpoint, window, fused=False)
         return WindowPredictor(pred, sub, sx, sy)
     except ValueError as exc:
         if isinstance(exc, DataError):

@@ -245,6 +245,12 @@ def class_rows(counts: dict) -> dict:
 # ----------------------------------------------------------------------------- gsat evaluate
 
 
+def pillar_inputs(cfg) -> tuple:
+    """The config values that decide a sample's pillars and input features (equal for an ensemble's members)."""
+    m = cfg.model
+    return (cfg.grid, cfg.pillars, m.permeability, m.ground_radius, m.empty_cells_unknown)
+
+
 def checkpoint_config(ckpt_config: dict, config_path: str | Path | None = None, overrides: list[str] | None = None):
     """The checkpoint's config, then a --config YAML merged over it, then --set overrides."""
     import yaml
@@ -278,7 +284,12 @@ def evaluate(
     config_path: str | Path | None = None,
     progress: bool = True,
 ) -> dict:
-    """Precision, recall, F1 (normal class), AUROC and cell counts of a checkpoint on some sequences."""
+    """Precision, recall, F1 (normal class), AUROC and cell counts of a checkpoint on some sequences.
+
+    Several checkpoints (a list, or paths joined by ',') are scored as one ensemble, as
+    `gsat.predict.EnsemblePredictor` maps: mean tau, and mean d / r against 1. The first one's config, grid and
+    samples are used; the others must pillarize alike (same grid, pillar and input-feature settings).
+    """
     from tqdm import tqdm
 
     from gsat.data.dataset import SampleDataset, ensure_cache, grid_from_dict, sample_params
@@ -296,12 +307,24 @@ def evaluate(
 
     if gt not in GT_KINDS:
         raise ConfigError(f"gt must be one of {', '.join(GT_KINDS)}, got {gt!r}")
-    checkpoint = Path(checkpoint)
+    from gsat.predict import checkpoint_paths
+
+    paths = checkpoint_paths(checkpoint)
+    checkpoint = paths[0]
     ckpt = load_checkpoint(checkpoint)
     cfg = checkpoint_config(ckpt["config"], config_path, overrides)
     dev = resolve_device(device if device != "auto" else cfg.train.device)
     net, sphere = model_from_checkpoint(ckpt, dev)
     grid = grid_from_dict(ckpt["grid"])
+    members = [(net, sphere.center.to(dev), float(sphere.radius))]  # (net, centre, radius) of each checkpoint
+    for path in paths[1:]:
+        other = load_checkpoint(path)
+        ocfg = checkpoint_config(other["config"], config_path, overrides)
+        if grid_from_dict(other["grid"]) != grid or pillar_inputs(ocfg) != pillar_inputs(cfg):
+            raise DataError(f"{path}: pillarizes differently from {checkpoint} (grid, pillars or input features); "
+                            "an ensemble's members must be trained alike")
+        onet, osphere = model_from_checkpoint(other, dev)
+        members.append((onet, osphere.center.to(dev), float(osphere.radius)))
     ev = cfg.evaluation
     window = eval_window(grid, ev.length_x, ev.length_y, ev.resolution)
     seqs = list(seqs)
@@ -320,8 +343,7 @@ def evaluate(
                          collate_with_classes, persistent=False)
     acc = BinaryAccumulator()
     per_class: dict = {}
-    center = sphere.center.to(dev)
-    radius = float(sphere.radius)
+    radius = float(sphere.radius) if len(members) == 1 else 1.0  # an ensemble scores mean d / r against 1
     include_empty = not cfg.model.empty_cells_unknown  # default: cells without points are unknown, not scored
     first = 0
     bar = tqdm(loader, desc="evaluate", unit="batch", disable=None if progress else True)
@@ -330,18 +352,20 @@ def evaluate(
             b = batch.batch_size
             shape = (b, grid.nx, grid.ny)
             batch = batch.to(dev, non_blocking=True)
-            out = net(batch.features, batch.coords, batch.counts, b, include_empty)
+            outs = [m(batch.features, batch.coords, batch.counts, b, include_empty) for m, _, _ in members]
             if gt == "semantic":
                 if batch.labels is None:
                     raise DataError(f"{cache_dir}: sequences {', '.join(seqs)} have no semantic labels; "
                                     "use --gt platform for simulated data, or label the scans")
-                d = dense(latent_distance_to(out.latent, center), out.cells, shape)  # (B, nx, ny)
+                ds = [dense(latent_distance_to(o.latent, c), o.cells, shape) / (1.0 if len(outs) == 1 else r)
+                      for o, (_, c, r) in zip(outs, members, strict=True)]
+                d = np.mean(ds, axis=0)  # (B, nx, ny): d of one model, or the members' mean d / r
                 labels = batch.labels.cpu().numpy()
                 add_semantic(acc, d, radius, labels, window)
                 dw = d[:, window.sx, window.sy]
                 add_class_cells(per_class, pairs, dw <= radius, np.isfinite(dw), window, grid)
             else:
-                tau = dense(out.tau, out.cells, shape)  # (B, nx, ny)
+                tau = np.mean([dense(o.tau, o.cells, shape) for o in outs], axis=0)  # (B, nx, ny)
                 truth = []
                 for i in range(first, first + b):  # one raster lookup per scan of the batch
                     t = truths[dataset.sequence_of(i)]
@@ -352,7 +376,8 @@ def evaluate(
             first += b
     result = {
         **result_with_rates(acc),
-        "gt": gt, "checkpoint": str(checkpoint), "epoch": int(ckpt["epoch"]), "sequences": ",".join(seqs),
+        "gt": gt, "checkpoint": ",".join(map(str, paths)), "members": len(paths), "epoch": int(ckpt["epoch"]),
+        "sequences": ",".join(seqs),
         "samples": len(dataset), "radius": radius, "window_m": [window.grid.nx * grid.resolution,
                                                                 window.grid.ny * grid.resolution],
     }

@@ -535,11 +535,12 @@ def make_predictor(backend: str = "torch", checkpoint: str | Path | None = None,
                    grid: Grid | None = None, threads: int = 1, cache_dir: str | Path | None = None):
     """The GSAT predictor of `gsat map --backend torch|onnx` (both return the same LocalMap layers).
 
-    torch: GSATPredictor of `checkpoint` with the BN-folded network (set torch's threads yourself).
+    torch: GSATPredictor of `checkpoint` with the BN-folded network (set torch's threads yourself); several
+    checkpoints (a list, or paths joined by ','): their `EnsemblePredictor`.
     onnx: OnnxPredictor of `onnx_path`; without one, the checkpoint is exported (and checked) first to
     `cache_dir` (default: beside the checkpoint) as gsat_<nx>x<ny>.onnx, reused when newer than it.
     """
-    from gsat.predict import GSATPredictor, OnnxPredictor
+    from gsat.predict import GSATPredictor, OnnxPredictor, checkpoint_paths, gsat_predictor
 
     if backend not in ("torch", "onnx"):
         raise ValueError(f"backend must be 'torch' or 'onnx', got {backend!r}")
@@ -550,10 +551,13 @@ def make_predictor(backend: str = "torch", checkpoint: str | Path | None = None,
         return pred
     if checkpoint is None:
         raise ValueError(f"backend {backend!r} needs a checkpoint" + (" or an ONNX model" if backend == "onnx" else ""))
-    checkpoint = Path(checkpoint)
-    torch_pred = GSATPredictor.from_checkpoint(checkpoint, grid)
+    paths = checkpoint_paths(checkpoint)
     if backend == "torch":
-        return fused_predictor(torch_pred)
+        return gsat_predictor(paths, grid)  # several checkpoints: their ensemble
+    if len(paths) > 1:
+        raise ValueError(f"backend onnx takes one checkpoint, got {len(paths)} (an ensemble runs with --backend torch)")
+    checkpoint = paths[0]
+    torch_pred = GSATPredictor.from_checkpoint(checkpoint, grid)
     g = torch_pred.grid
     out = Path(cache_dir or checkpoint.parent) / f"gsat_{g.nx}x{g.ny}.onnx"
     if not out.is_file() or out.stat().st_mtime < checkpoint.stat().st_mtime:

@@ -461,13 +461,13 @@ def make_method(name: str, checkpoint: str | Path | None = None, lesta_checkpoin
                              "prepare_nav_models)")
         return LestaPredictor.from_checkpoint(Path(lesta_checkpoint), grid, device)
     if name == "gsat":
-        from gsat.export import fused_predictor
-        from gsat.predict import GSATPredictor
+        from gsat.predict import gsat_predictor
 
         if checkpoint is None:
             raise ValueError("method gsat needs a GSAT checkpoint (--checkpoint, or --models from prepare_nav_models)")
-        # BN folded into the layers, the head on the occupied cells only: 30 % less map time per step
-        return fused_predictor(GSATPredictor.from_checkpoint(Path(checkpoint), grid, device))
+        # BN folded into the layers, the head on the occupied cells only: 30 % less map time per step; several
+        # checkpoints (joined by ',') map as one ensemble
+        return gsat_predictor(checkpoint, grid, device)
     if name == "truth":
         if model is None:
             raise ValueError("method truth needs the platform model")
@@ -918,7 +918,8 @@ def navigate(
     codes = correction_classes(correct_classes)
     if models is not None and not (Path(models) / MANIFEST).is_file():
         raise FileNotFoundError(f"{models}: no {MANIFEST} (written by prepare_nav_models)")
-    manifest = read_manifest(models) or read_manifest(checkpoint) or read_manifest(lesta_checkpoint)
+    first = None if checkpoint is None else str(checkpoint).split(",")[0]  # an ensemble: its first member
+    manifest = read_manifest(models) or read_manifest(first) or read_manifest(lesta_checkpoint)
     checkpoint = checkpoint or manifest.get("gsat_checkpoint")
     lesta_checkpoint = lesta_checkpoint or manifest.get("lesta_checkpoint")
     if train_world_seed is None:

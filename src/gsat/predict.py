@@ -105,7 +105,15 @@ class GSATPredictor:
         are encoded without the padded tensor and the head runs on the occupied cells only; otherwise the
         network's `dense_maps` runs on the padded pillars. Both give the same layers (within ~1e-6).
         """
-        pp = self.pillar_points(points)
+        return self.predict_pillars(self.pillar_points(points))
+
+    def pillar_settings(self) -> tuple:
+        """What decides a scan's pillars (grid, z range, points per pillar, extra features); equal: same pillars."""
+        return (self.grid, tuple(self.z_range), self.max_points, self.ground_radius, self.permeability)
+
+    @torch.inference_mode()
+    def predict_pillars(self, pp: PillarPoints) -> LocalMap:
+        """Layers of one scan's compact pillars (`pillar_points`); see `predict`."""
         if len(pp.counts) == 0:
             return layers_from_pillars(pp, np.zeros(0, np.float32), np.zeros(0, np.float32), self.radius)
         counts = torch.from_numpy(pp.counts.astype(np.int64)).to(self.device)
@@ -128,6 +136,89 @@ class GSATPredictor:
         maps = self.net.dense_maps(feats, coords, counts, 1, self.center, self.empty_unknown)
         return layers_from_pillars(pp, maps.tau[0].float().cpu().numpy(), maps.distance[0].float().cpu().numpy(),
                                    self.radius)
+
+
+class EnsemblePredictor:
+    """Several GSAT predictors on one grid as one map: the members' layers averaged cell by cell.
+
+    traversability and anomaly (d / r) are the members' means, normal is mean d / r <= 1 (so the layers agree
+    as a single model's do), elevation and observed are the first member's. Models trained with different
+    seeds make different mistakes on terrain none of them drove over; averaging their tau narrows that spread
+    (a deep ensemble, Lakshminarayanan et al. 2017). When the members pillarize alike
+    (`GSATPredictor.pillar_settings`), a scan is pillarized once for all of them.
+    """
+
+    name = "gsat"
+
+    def __init__(self, members: list[GSATPredictor]):
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least 2 members, got {len(members)}")
+        grid = members[0].grid
+        for m in members[1:]:
+            if m.grid != grid:
+                raise ValueError(f"ensemble members map different grids: {grid} and {m.grid}")
+        self.members, self.grid = list(members), grid
+        self.shared = all(m.pillar_settings() == members[0].pillar_settings() for m in members[1:])
+
+    @property
+    def radius(self) -> float:
+        """d / r is already relative: the ensemble's anomaly layer has radius 1."""
+        return 1.0
+
+    def predict(self, points: np.ndarray) -> LocalMap:
+        """Averaged layers of one levelled scan (N, >=3)."""
+        if self.shared:
+            pp = self.members[0].pillar_points(points)
+            maps = [m.predict_pillars(pp) for m in self.members]
+        else:
+            maps = [m.predict(points) for m in self.members]
+        return average_maps(maps)
+
+
+def average_maps(maps: list[LocalMap]) -> LocalMap:
+    """One LocalMap of several on the same grid: mean traversability and anomaly (d / r), normal where that is <= 1."""
+    first = maps[0]
+    tau = np.stack([m.traversability for m in maps])  # (K, nx, ny), NaN unknown
+    known = np.isfinite(tau)
+    count = known.sum(axis=0)
+    seen = count > 0
+
+    def mean(a: np.ndarray) -> np.ndarray:
+        total = np.where(np.isfinite(a), a, 0.0).sum(axis=0)
+        return np.where(seen, total / np.maximum(count, 1), np.nan).astype(np.float32)
+
+    anomaly = mean(np.stack([m.anomaly for m in maps]))
+    normal = np.where(seen, (anomaly <= 1.0).astype(np.float32), np.nan).astype(np.float32)
+    return LocalMap(first.grid, mean(tau), anomaly, normal, first.elevation, first.observed | seen)
+
+
+def gsat_predictor(checkpoints: str | Path | list, grid: Grid | None = None, device: str | torch.device = "cpu",
+                   fused: bool = True):
+    """The GSAT predictor of one checkpoint, or an `EnsemblePredictor` of several (a list, or paths joined by ',').
+
+    fused: each network with batch norm folded into its layers (`gsat.export.fused_predictor`; same layers,
+    less time). Members load on `grid` (default: the first checkpoint's training grid).
+    """
+    paths = checkpoint_paths(checkpoints)
+    members = []
+    for path in paths:
+        pred = GSATPredictor.from_checkpoint(path, grid, device)
+        grid = grid or pred.grid
+        if fused:
+            from gsat.export import fused_predictor
+
+            pred = fused_predictor(pred)
+        members.append(pred)
+    return members[0] if len(members) == 1 else EnsemblePredictor(members)
+
+
+def checkpoint_paths(checkpoints: str | Path | list) -> list[Path]:
+    """Checkpoint paths of one path, a list, or paths joined by ','; ValueError when none is given."""
+    items = checkpoints if isinstance(checkpoints, (list, tuple)) else str(checkpoints).split(",")
+    paths = [Path(str(c).strip()) for c in items if str(c).strip()]
+    if not paths:
+        raise ValueError(f"no checkpoint in {checkpoints!r}")
+    return paths
 
 
 def _baseline_layers(grid: Grid, trav: np.ndarray, points: np.ndarray, threshold: float = 0.5) -> LocalMap:
