@@ -419,6 +419,30 @@ def test_prepare_records_husky_drives_and_splits(tmp_path, monkeypatch):
     assert again["gsat_checkpoint"] == str(tmp_path / "gsat" / "best.pt")  # the validated epoch when there is one
 
 
+def test_prepare_an_ensemble_trains_one_run_per_seed(tmp_path, monkeypatch):
+    calls = []
+
+    def fake_train(data, train_seqs, val_seqs, out, cfg, device=None, seed=None, epochs=None, progress=True):
+        calls.append((Path(data), Path(out), seed))
+        (Path(out)).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "best.pt").write_bytes(b"")
+        return {"epochs": epochs, "completed": epochs, "best": {}}
+
+    monkeypatch.setattr("gsat.train.train", fake_train)
+    monkeypatch.setattr("gsat.baselines.lesta.train_lesta", lambda *a, **k: ({}, {"stop_reason": "test", "cells": 0}))
+    monkeypatch.setattr("gsat.baselines.lesta.save_lesta", lambda path, *a, **k: Path(path))
+    manifest = prepare_nav_models(tmp_path, world_seed_train=11, sequences=2, frames=6, epochs=3, seed=4,
+                                  ensemble=3, progress=False)
+    assert calls == [(tmp_path / "data", tmp_path / "gsat", 4),  # the others train from the first run's samples
+                     (tmp_path / "gsat" / "cache", tmp_path / "gsat_seed5", 5),
+                     (tmp_path / "gsat" / "cache", tmp_path / "gsat_seed6", 6)]
+    assert manifest["gsat_ensemble"] == 3
+    assert manifest["gsat_checkpoint"].split(",") == [str(tmp_path / d / "best.pt")
+                                                      for d in ("gsat", "gsat_seed5", "gsat_seed6")]
+    with pytest.raises(ValueError, match="at least 1"):
+        prepare_nav_models(tmp_path, sequences=2, frames=6, ensemble=0, progress=False)
+
+
 def test_cli_prepare_trains_the_models_then_runs_or_stops(tmp_path, monkeypatch, capsys):
     from gsat.cli import main
 
@@ -452,6 +476,12 @@ def test_cli_prepare_trains_the_models_then_runs_or_stops(tmp_path, monkeypatch,
                  "--train-set", "loss.unlabeled_mean=unlabeled"]) == 0
     assert calls["prepare"][1]["cfg"].loss.unlabeled_mean == "unlabeled"
     assert main(["navigate", "--prepare", "--models", models, "--trials", "0", "--train-set", "loss.bogus=1"]) == 2
+    config = tmp_path / "nav.yaml"
+    config.write_text("loss:\n  split_scale: 1.45\n")
+    assert main(["navigate", "--prepare", "--models", models, "--trials", "0", "--train-config", str(config),
+                 "--train-set", "model.permeability=true", "--ensemble", "3"]) == 0
+    cfg = calls["prepare"][1]["cfg"]
+    assert cfg.loss.split_scale == 1.45 and cfg.model.permeability and calls["prepare"][1]["ensemble"] == 3
 
 
 def test_set_nav_keys_reach_the_closed_loop_and_bad_ones_are_named(capsys):

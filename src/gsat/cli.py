@@ -363,7 +363,9 @@ def cmd_navigate(args) -> int:
             raise CommandError("--prepare needs --models DIR (where the recordings and models are written)")
         from gsat.config import load_config
 
-        extra = {"cfg": load_config(None, args.train_set)} if args.train_set else {}
+        extra = {"cfg": load_config(args.train_config, args.train_set)} if args.train_set or args.train_config else {}
+        if args.ensemble != 1:
+            extra["ensemble"] = args.ensemble
         manifest = prepare_nav_models(args.models, world_seed_train=args.train_world_seed, sequences=args.sequences,
                                       frames=args.frames, epochs=args.epochs, seed=args.seed, device=args.device,
                                       **extra)
@@ -668,8 +670,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--frames", type=int, default=1200, help="frames per recorded sequence")
     g.add_argument("--epochs", type=int, default=25, help="GSAT training epochs")
     g.add_argument("--device", default="cpu", help="training device: cpu | cuda | auto")
+    g.add_argument("--train-config", metavar="FILE",
+                   help="GSAT training config YAML, e.g. configs/husky-nav.yaml (default: the paper's defaults)")
     g.add_argument("--train-set", metavar="SECTION.KEY=VALUE", action="append", default=[],
                    help="GSAT training config override, e.g. loss.unlabeled_mean=unlabeled (repeatable)")
+    g.add_argument("--ensemble", type=int, default=1, metavar="K",
+                   help="train K GSAT runs (seeds --seed .. --seed + K - 1) and navigate with their ensemble")
     p.set_defaults(func=cmd_navigate)
 
     p = sub.add_parser("demo", help="run the pipeline on built-in data (what `make demo` runs)")

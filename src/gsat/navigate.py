@@ -48,6 +48,7 @@ Protocol
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import json as jsonlib
 import logging
@@ -1031,12 +1032,15 @@ def prepare_nav_models(
     cfg=None,
     record_overrides: dict | None = None,
     progress: bool = True,
+    ensemble: int = 1,
 ) -> dict:
     """Record the Husky's training drives in the training world, train GSAT and LeSTA; writes out/nav_models.json.
 
     `record_overrides` (default RECORD_OVERRIDES) adjust the operator of the recordings. Layout:
     out/data/<NN>/ (recorded sequences), out/gsat/ (GSAT run: best.pt, last.pt, cache/), out/lesta.pt.
-    Sequences already recorded with the same arguments are kept.
+    Sequences already recorded with the same arguments are kept. `ensemble` K > 1 trains K GSAT runs with
+    seeds seed .. seed + K - 1 (the others in out/gsat_seed<N>/, from out/gsat/cache) and records their
+    ensemble (`gsat.predict.EnsemblePredictor`) as the GSAT checkpoint: their paths joined by ','.
     """
     import yaml
 
@@ -1048,6 +1052,8 @@ def prepare_nav_models(
 
     if sequences < 2:
         raise ValueError("prepare_nav_models needs at least 2 sequences (80/20 train/val split)")
+    if ensemble < 1:
+        raise ValueError(f"ensemble must be at least 1 GSAT run, got {ensemble}")
     t0 = time.perf_counter()
     out = Path(out)
     data = out / "data"
@@ -1076,6 +1082,10 @@ def prepare_nav_models(
     cfg.train.device = device
     summary = train(data, train_seqs, val_seqs, out / "gsat", cfg, device=device, seed=seed, epochs=epochs,
                     progress=progress)
+    runs = [out / "gsat"] + [out / f"gsat_seed{seed + k}" for k in range(1, ensemble)]
+    for k, run in enumerate(runs[1:], start=1):  # the ensemble's other members read the first run's samples
+        train(out / "gsat" / "cache", train_seqs, val_seqs, run, copy.deepcopy(cfg), device=device, seed=seed + k,
+              epochs=epochs, progress=progress)
     t2 = time.perf_counter()
     params = lesta_preset("husky")
     state, history = train_lesta(samples_from_cache(out / "gsat" / "cache", train_seqs), map_grid(), params, seed)
@@ -1096,7 +1106,8 @@ def prepare_nav_models(
         "val_seqs": val_seqs,
         "epochs": int(epochs),
         "seed": int(seed),
-        "gsat_checkpoint": str(out / "gsat" / ("best.pt" if (out / "gsat" / "best.pt").is_file() else "last.pt")),
+        "gsat_checkpoint": ",".join(str(r / ("best.pt" if (r / "best.pt").is_file() else "last.pt")) for r in runs),
+        "gsat_ensemble": int(ensemble),
         "gsat_summary": {k: summary.get(k) for k in ("epochs", "completed", "best")},
         "lesta_checkpoint": str(lesta_path),
         "lesta_stop_reason": history.get("stop_reason"),
