@@ -11,7 +11,9 @@
 # Measured in docs/results.md ("Ray permeability as an input; slopes judged by the body"), 8 epochs, best.pt,
 # seeds 0-4: world 1 7/4/5/6/4 of 10 with 0.5/1.2/0.9/0.4/1.7 collisions, world 2 9/5/4/5/6 of 10 with
 # 0.5/0.1/0.9/0.7/0.4 (the split alone: 4/7/8 of 10 with 2.1/1.4/1.7 on world 1). The target (9/10 with fewer
-# collisions than both baselines) is not met; the spread between seeds is large.
+# collisions than both baselines) is not met; the spread between seeds is large. Navigating with an ensemble of
+# three seeds (gsat navigate --checkpoint A/best.pt,B/best.pt,C/best.pt) narrows it: 5-7 of 10 on world 1,
+# 5-9 of 10 with 0.1-0.4 collisions on world 2 (docs/results.md, "Ensembles of training seeds").
 loss:
   split_scale: 1.45
   synthetic_weight: 0.3
