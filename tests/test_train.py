@@ -262,6 +262,20 @@ def test_hypersphere_pass_uses_the_mean_positive_latent(cache, cell_skip):
     np.testing.assert_allclose(sphere.radius, r0, rtol=1e-6)  # EMA of an unchanged mean distance
 
 
+def test_hypersphere_pass_without_positive_cells_names_the_data_problem(cache):
+    from gsat.data.frame import DataError
+
+    cfg = tiny_cfg()
+    grid = model_grid(cfg)
+    ds = SampleDataset(cache, ["00"], sample_params(cfg, grid, train=False, labels=False))
+    batches = list(make_loader(ds, range(len(ds)), 4, 0, torch.device("cpu")))
+    for b in batches:
+        b.supervision[...] = -1  # nothing driven over
+    net = build_model(cfg.model, grid.nx, grid.ny).eval()
+    with pytest.raises(DataError, match="no positive cells"):
+        hypersphere_pass(net, batches, Hypersphere(8), 0, False, torch.device("cpu"), DistInfo())
+
+
 def test_device_errors_are_clear():
     assert resolve_device("cpu").type == "cpu" and resolve_device("auto").type in ("cpu", "cuda")
     with pytest.raises(ConfigError, match="expected auto, cpu"):

@@ -423,7 +423,13 @@ def hypersphere_pass(net: GSATNet, loader: DataLoader, sphere: Hypersphere, epoc
     if new_center:
         stats = SphereStats(sphere.latent_dim)
         stats.add(z)
-        sphere.update_center(stats.all_reduce().mean_latent(), epoch)
+        try:
+            mean = stats.all_reduce().mean_latent()
+        except ValueError as exc:  # every rank sees the same reduced count
+            raise DataError("the training samples hold no positive cells (no occupied cell under the robot's "
+                            "footprint in any supervision window): the drives are too short for "
+                            "supervision.future_window, or their poses do not move") from exc
+        sphere.update_center(mean, epoch)
     stats = SphereStats(sphere.latent_dim)
     stats.add(z, sphere.center)
     sphere.update_radius(stats.all_reduce().mean_distance())
