@@ -61,8 +61,9 @@ def run_platform(out: Path, platform: str, frames: int, epochs: int, seed: int, 
     if ensemble < 1:
         raise ValueError(f"ensemble must be >= 1, got {ensemble}")
     runs = [run if k == 0 else out / "runs" / f"{platform}_seed{seed + k}" for k in range(ensemble)]
-    summaries = [train(data, ["00", "01"], ["02"], r, cfg=cfg, seed=seed + k, epochs=epochs, progress=False)
-                 for k, r in enumerate(runs)]
+    # the ensemble's other members train from the first run's prepared samples (the same files)
+    summaries = [train(data if k == 0 else run / "cache", ["00", "01"], ["02"], r, cfg=cfg, seed=seed + k,
+                       epochs=epochs, progress=False) for k, r in enumerate(runs)]
     t2 = time.perf_counter()
     res = {"platform": platform, "config": config_name, "frames_per_route": frames,
            "epochs": epochs, "seed": seed, "ensemble": ensemble,

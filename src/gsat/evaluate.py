@@ -357,15 +357,17 @@ def evaluate(
                 if batch.labels is None:
                     raise DataError(f"{cache_dir}: sequences {', '.join(seqs)} have no semantic labels; "
                                     "use --gt platform for simulated data, or label the scans")
-                ds = [dense(latent_distance_to(o.latent, c), o.cells, shape) / (1.0 if len(outs) == 1 else r)
-                      for o, (_, c, r) in zip(outs, members, strict=True)]
-                d = np.mean(ds, axis=0)  # (B, nx, ny): d of one model, or the members' mean d / r
+                ds = [dense(latent_distance_to(o.latent, c), o.cells, shape) for o, (_, c, _) in zip(outs, members,
+                                                                                                     strict=True)]
+                # (B, nx, ny): d of one model, or the members' mean d / r
+                d = ds[0] if len(ds) == 1 else np.mean([dk / m[2] for dk, m in zip(ds, members, strict=True)], axis=0)
                 labels = batch.labels.cpu().numpy()
                 add_semantic(acc, d, radius, labels, window)
                 dw = d[:, window.sx, window.sy]
                 add_class_cells(per_class, pairs, dw <= radius, np.isfinite(dw), window, grid)
             else:
-                tau = np.mean([dense(o.tau, o.cells, shape) for o in outs], axis=0)  # (B, nx, ny)
+                taus = [dense(o.tau, o.cells, shape) for o in outs]  # (B, nx, ny) each
+                tau = taus[0] if len(taus) == 1 else np.mean(taus, axis=0)
                 truth = []
                 for i in range(first, first + b):  # one raster lookup per scan of the batch
                     t = truths[dataset.sequence_of(i)]

@@ -170,8 +170,6 @@ def split_nav_overrides(items: list[str] | None, base: NavParams | None = None) 
     checked against the field's type, as `gsat.config` checks a config section); anything else is left for
     the simulated world. ConfigError (a ValueError) names a bad item.
     """
-    import copy
-
     import yaml
 
     from gsat.config import ConfigError, merge_section
@@ -919,7 +917,9 @@ def navigate(
     codes = correction_classes(correct_classes)
     if models is not None and not (Path(models) / MANIFEST).is_file():
         raise FileNotFoundError(f"{models}: no {MANIFEST} (written by prepare_nav_models)")
-    first = None if checkpoint is None else str(checkpoint).split(",")[0]  # an ensemble: its first member
+    from gsat.predict import checkpoint_paths
+
+    first = checkpoint_paths(checkpoint)[0] if checkpoint else None  # an ensemble: its first member
     manifest = read_manifest(models) or read_manifest(first) or read_manifest(lesta_checkpoint)
     checkpoint = checkpoint or manifest.get("gsat_checkpoint")
     lesta_checkpoint = lesta_checkpoint or manifest.get("lesta_checkpoint")

@@ -160,11 +160,6 @@ class EnsemblePredictor:
         self.members, self.grid = list(members), grid
         self.shared = all(m.pillar_settings() == members[0].pillar_settings() for m in members[1:])
 
-    @property
-    def radius(self) -> float:
-        """d / r is already relative: the ensemble's anomaly layer has radius 1."""
-        return 1.0
-
     def predict(self, points: np.ndarray) -> LocalMap:
         """Averaged layers of one levelled scan (N, >=3)."""
         if self.shared:
@@ -199,16 +194,13 @@ def gsat_predictor(checkpoints: str | Path | list, grid: Grid | None = None, dev
     fused: each network with batch norm folded into its layers (`gsat.export.fused_predictor`; same layers,
     less time). Members load on `grid` (default: the first checkpoint's training grid).
     """
-    paths = checkpoint_paths(checkpoints)
+    from gsat.export import fused_predictor
+
     members = []
-    for path in paths:
+    for path in checkpoint_paths(checkpoints):
         pred = GSATPredictor.from_checkpoint(path, grid, device)
         grid = grid or pred.grid
-        if fused:
-            from gsat.export import fused_predictor
-
-            pred = fused_predictor(pred)
-        members.append(pred)
+        members.append(fused_predictor(pred) if fused else pred)
     return members[0] if len(members) == 1 else EnsemblePredictor(members)
 
 
