@@ -357,10 +357,11 @@ def evaluate(
                 if batch.labels is None:
                     raise DataError(f"{cache_dir}: sequences {', '.join(seqs)} have no semantic labels; "
                                     "use --gt platform for simulated data, or label the scans")
-                ds = [dense(latent_distance_to(o.latent, c), o.cells, shape) for o, (_, c, _) in zip(outs, members,
-                                                                                                     strict=True)]
-                # (B, nx, ny): d of one model, or the members' mean d / r
-                d = ds[0] if len(ds) == 1 else np.mean([dk / m[2] for dk, m in zip(ds, members, strict=True)], axis=0)
+                ds = [dense(latent_distance_to(o.latent, c), o.cells, shape)  # (B, nx, ny) d of each member
+                      for o, (_, c, _) in zip(outs, members, strict=True)]
+                radii = [r for _, _, r in members]
+                # d of one model as it is, or the members' mean d / r (scored against 1)
+                d = ds[0] if len(ds) == 1 else np.mean([dk / rk for dk, rk in zip(ds, radii, strict=True)], axis=0)
                 labels = batch.labels.cpu().numpy()
                 add_semantic(acc, d, radius, labels, window)
                 dw = d[:, window.sx, window.sy]

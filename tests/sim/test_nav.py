@@ -22,7 +22,7 @@ from gsat.sim.nav import (
     in_collision,
     waypoint_reached,
 )
-from gsat.sim.platform import HIGH_BUSH_VEG, LOW_BUSH_VEG, PlatformModel, terrain_factors
+from gsat.sim.platform import PlatformModel, terrain_factors
 from gsat.sim.terrain import cell_centres, world_grid
 from gsat.sim.world import WorldMesh, heightfield_faces
 
@@ -104,7 +104,8 @@ def test_slopes_collide_where_the_body_rests_on_them_or_per_cell():
     assert not in_collision(model, 2.0, 0.0, 0.0, scale, "body")  # on the slope within the limit
     assert in_collision(model, 3.6, 0.0, 0.0, scale, "body") and in_collision(model, 3.6, 0.0, 0.0, scale, "cell")
     assert contact_object(model, np.ones(model.blocked.shape, np.uint8), 3.6, 0.0, 0.0, scale) == "slope or step"
-    f.veg_kind[X > 3.0], f.veg_height[X > 3.0] = LOW_BUSH_VEG, 0.3  # low bushes on the steep flank: still a slope
+    # low bushes on the steep flank (bush class, vegetation that does not stop the platform): still a slope
+    assert not model.tall_vegetation.any()
     assert contact_object(model, np.full(model.blocked.shape, 19, np.uint8), 3.6, 0.0, 0.0, scale) == "slope or step"
     with pytest.raises(ValueError, match="slope_contact"):
         in_collision(model, 0.0, 0.0, 0.0, scale, "wheel")
@@ -123,7 +124,7 @@ def test_collisions_are_named_by_what_they_touch():
     bush = (np.abs(X - 1.3) < 0.05) | (np.abs(X - 1.5) < 0.05)
     classes[bush] = 19
     assert contact_object(model, classes, 1.2, 0.0, 0.0, scale) == "rubble"  # bush cells without tall vegetation
-    model.f.veg_kind[bush] = HIGH_BUSH_VEG
+    model.tall_vegetation[bush] = True  # a high bush there
     assert contact_object(model, classes, 0.65, 0.0, 0.0, scale) == "rubble"  # front edge 1.05 m: the rock only
     assert contact_object(model, classes, 1.2, 0.0, 0.0, scale) == "high bush"  # front edge 1.6 m: more bush
     assert contact_object(model, classes, 11.8, 5.0, 0.0, scale) == "world edge"

@@ -53,7 +53,7 @@ from gsat.sim.drive import base_pose, mount
 from gsat.sim.dwa import Costmap, DWAParams, plan, point_clearance
 from gsat.sim.lidar import Raycaster, SensorModel, sensor_model, simulate_scan
 from gsat.sim.objects import BARRIER, BUILDING, BUSH, FENCE, LOG, PERSON, POLE, RUBBLE, TREE, VEHICLE
-from gsat.sim.platform import HIGH_BUSH_VEG, LOW_BUSH_VEG, PlatformModel
+from gsat.sim.platform import PlatformModel
 from gsat.sim.terrain import nearest_cell
 from gsat.supervision import level_points
 
@@ -232,8 +232,8 @@ def contact_object(model: PlatformModel, classes: np.ndarray | None, x: float, y
     classes: the world's (nx, ny) RELLIS-3D class raster, or None (a hand-made world: 'obstacle'). An object
     class names a touching point only where the point is obstructed (`PlatformModel.obstructed`), not merely
     steep: grass or low bushes on a slope beyond the platform are a slope. A bush cell counts where its
-    vegetation stops the platform (a high bush, or one at least `max_veg_height` tall) and is called a high
-    bush; a low bush on a terrain step is a step.
+    vegetation stops the platform (`PlatformModel.tall_vegetation`) and is called a high bush; a low bush on a
+    terrain step is a step.
     """
     from gsat.data.ontology import class_name
 
@@ -247,10 +247,7 @@ def contact_object(model: PlatformModel, classes: np.ndarray | None, x: float, y
         return "obstacle"
     ix, iy = nearest_cell(g, pts[hit & inside])
     cls = classes[ix, iy]
-    f = model.f
-    tall_veg = (f.veg_kind[ix, iy] == HIGH_BUSH_VEG) | (
-        (f.veg_kind[ix, iy] >= LOW_BUSH_VEG) & (f.veg_height[ix, iy] >= model.cfg.max_veg_height))
-    solid = np.isin(cls, OBSTACLE_CLASSES) & model.obstructed[ix, iy] & ((cls != BUSH) | tall_veg)
+    solid = np.isin(cls, OBSTACLE_CLASSES) & model.obstructed[ix, iy] & ((cls != BUSH) | model.tall_vegetation[ix, iy])
     if not solid.any():
         return "slope or step"
     values, counts = np.unique(cls[solid], return_counts=True)

@@ -134,11 +134,10 @@ class PlatformModel:
             * np.where(factors.surface == PUDDLE, c.puddle_efficiency, 1.0)
         )
         slope = np.hypot(factors.gx, factors.gy)
-        self.obstructed = (
-            (factors.veg_kind == HIGH_BUSH_VEG)
-            | ((factors.veg_kind >= LOW_BUSH_VEG) & (factors.veg_height >= c.max_veg_height))
-            | (step > c.max_step)
-        )  # (nx, ny) bool: blocked whatever the slope (vegetation, steps, solid objects)
+        self.tall_vegetation = (factors.veg_kind == HIGH_BUSH_VEG) | (
+            (factors.veg_kind >= LOW_BUSH_VEG) & (factors.veg_height >= c.max_veg_height)
+        )  # (nx, ny) bool: vegetation that stops the platform (high bushes, or too tall)
+        self.obstructed = self.tall_vegetation | (step > c.max_step)  # (nx, ny) bool: blocked whatever the slope
         self.steep = slope > np.tan(np.radians(c.max_slope_deg))  # (nx, ny) bool: steeper than max_slope_deg
         self.blocked = self.obstructed | self.steep  # (nx, ny) bool
         self.static_eta = np.where(self.blocked, 0.0, eta).astype(np.float32)  # (nx, ny)
