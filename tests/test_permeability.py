@@ -90,3 +90,19 @@ def test_a_solid_box_stops_the_rays_foliage_lets_them_through():
     ix, iy, _ = GRID.cell_index(pts)
     face = pts[(ix == 12) & (iy == 8), 2]  # the rock's cell: the face rises 0.45 m above the ground before it
     assert face.max() - face.min() > 0.4
+
+
+def test_non_finite_rays_and_rays_on_the_sensor_axis_are_skipped():
+    cell = [(2.25, 0.25, -1.0), (2.25, 0.25, -0.7), (2.2, 0.3, -0.5)]
+    through = [(4.5, 0.5, -1.5)] * 3
+    pts = np.float32(cell + through)
+    junk = np.float32([(np.nan, 1.0, -1.0), (np.inf, 0.0, -1.0), (4.5, 0.5, np.nan), (0.0, 0.0, -1.0),
+                       (4.5, -np.inf, -1.5)])
+    pp = pillar_points(pts, GRID, permeability=True)
+    ix, iy, _ = GRID.cell_index(np.float32([[2.25, 0.25, 0.0]]))
+    row = np.flatnonzero((pp.coords[:, 0] == ix[0]) & (pp.coords[:, 1] == iy[0]))
+    low, top, ends = np.float32([-1.0]), np.float32([-0.5]), np.int64([2])
+    cells = pp.cell_index()[row]
+    clean = ray_permeability(pts, cells, low, top, ends, GRID)
+    dirty = ray_permeability(np.concatenate([junk[:2], pts, junk[2:]]), cells, low, top, ends, GRID)
+    assert clean[0] == pytest.approx(3 / 5) and dirty[0] == clean[0]

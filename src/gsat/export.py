@@ -108,6 +108,29 @@ def scatter_channels_last(pillar_features: torch.Tensor, coords: torch.Tensor, b
     return flat.reshape(batch_size, nx, ny, c).permute(0, 3, 1, 2)  # (B, C, nx, ny), strides of NHWC
 
 
+def encode_split(points: torch.Tensor, offsets: torch.Tensor, counts: torch.Tensor, point_weight_t: torch.Tensor,
+                 pillar_weight_t: torch.Tensor, bias: torch.Tensor,
+                 slots: tuple[torch.Tensor, list[int]] | None = None) -> torch.Tensor:
+    """ReLU(max over a pillar's points of points (K, 3) @ point_weight_t + offsets (P, F) @ pillar_weight_t + bias).
+
+    The pillar encoder split into its per-point and per-pillar terms (`FusedGSATNet.encode_pillar_points`):
+    (P, C) for weights (3, C), (F, C) and a bias (C,).
+    """
+    x = torch.matmul(points, point_weight_t)  # (K, C)
+    if slots is None:
+        x = torch.segment_reduce(x, "max", lengths=counts, unsafe=True)  # (P, C)
+    else:
+        by_count, widths = slots
+        top = x[: widths[0]].clone()  # (P, C) slot 0: every pillar, by count
+        start = widths[0]
+        for w in widths[1:]:  # slots 1..S-1 (S <= M): their pillars are a prefix of by_count
+            torch.maximum(top[:w], x[start:start + w], out=top[:w])
+            start += w
+        x = torch.empty_like(top).index_copy_(0, by_count, top)  # (P, C) back in pillar order
+    x += torch.addmm(bias, offsets, pillar_weight_t)  # (P, C) per-pillar term + bias
+    return torch.relu_(x)
+
+
 class FusedGSATNet(nn.Module):
     """Eval-only copy of a GSATNet for inference: BN folded, no dropout/reconstruction; `dense_maps` only."""
 
@@ -192,19 +215,8 @@ class FusedGSATNet(nn.Module):
         With slots = (by_count (P,), widths) of `PillarPoints.slot_order`, points are in that slot-major
         order and the max runs over contiguous slot blocks (the same values; ~2x faster on a full scan).
         """
-        x = torch.matmul(points, self.point_weight_t)  # (K, C)
-        if slots is None:
-            x = torch.segment_reduce(x, "max", lengths=counts, unsafe=True)  # (P, C)
-        else:
-            by_count, widths = slots
-            top = x[: widths[0]].clone()  # (P, C) slot 0: every pillar, by count
-            start = widths[0]
-            for w in widths[1:]:  # slots 1..S-1 (S <= M): their pillars are a prefix of by_count
-                torch.maximum(top[:w], x[start:start + w], out=top[:w])
-                start += w
-            x = torch.empty_like(top).index_copy_(0, by_count, top)  # (P, C) back in pillar order
-        x += torch.addmm(self.point_linear.bias, offsets, self.pillar_weight_t)  # (P, C) per-pillar term + bias
-        return torch.relu_(x)
+        return encode_split(points, offsets, counts, self.point_weight_t, self.pillar_weight_t, self.point_linear.bias,
+                            slots)
 
     def cell_outputs(self, pillar: torch.Tensor, cells: torch.Tensor, center: torch.Tensor,
                      offsets: torch.Tensor | None = None):

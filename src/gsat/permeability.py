@@ -32,12 +32,13 @@ def ray_permeability(rays: np.ndarray, cells: np.ndarray, low: np.ndarray, top: 
     perm = np.zeros(len(cells), np.float32)
     low, top = np.asarray(low, np.float32), np.asarray(top, np.float32)
     band = np.flatnonzero(top > low + np.float32(floor))  # (Q,) pillars with an occupied band
-    xyz = np.asarray(rays, dtype=np.float64)[:, :3]
-    xyz = xyz[np.isfinite(xyz).all(axis=1)]
-    rho = np.hypot(xyz[:, 0], xyz[:, 1])  # (N,) horizontal range of each return [m]
-    xyz, rho = xyz[rho > 0], rho[rho > 0]
-    if len(band) == 0 or len(xyz) == 0:
+    rays = np.asarray(rays)
+    x, y, z = (rays[:, i].astype(np.float64) for i in range(3))  # (N,) each, contiguous [m]
+    rho = np.hypot(x, y)  # (N,) horizontal range of each return [m]
+    good = np.isfinite(z) & np.isfinite(rho) & (rho > 0)  # finite points off the sensor's axis
+    if len(band) == 0 or not good.any():
         return perm
+    z, rho = z[good], rho[good]
     res = grid.resolution
     ix, iy = np.divmod(cells[band].astype(np.int64), grid.ny)
     cx, cy = grid.cell_centers()
@@ -54,12 +55,13 @@ def ray_permeability(rays: np.ndarray, cells: np.ndarray, low: np.ndarray, top: 
     s_lo = ((low[band] + np.float32(floor)) / rho_c).astype(np.float32)  # (Q,) the band as slopes
     s_hi = (top[band] / rho_c).astype(np.float32)
     rho32 = rho.astype(np.float32)
-    slope32 = (xyz[:, 2] / rho).astype(np.float32)  # (N,) height per metre of range of each ray
+    slope32 = (z / rho).astype(np.float32)  # (N,) height per metre of range of each ray
     # Rays that pass no cell whatever their azimuth (short ones, ground returns below every band) are dropped.
     useful = np.flatnonzero((rho32 > beyond.min()) & (slope32 > s_lo.min()) & (slope32 < s_hi.max()))
     if len(useful) == 0:
         return perm
-    az = np.arctan2(xyz[useful, 1], xyz[useful, 0])  # (U,) azimuth of each ray [rad]
+    good = np.flatnonzero(good)[useful]  # (U,) rows of the useful rays in `rays`
+    az = np.arctan2(y[good], x[good])  # (U,) azimuth of each ray [rad]
     by_az = np.argsort(az)  # ties in any order: each pair is tested on its own
     order, az_sorted = useful[by_az], az[by_az]  # rays by azimuth
     az_ext = np.concatenate([az_sorted - 2 * np.pi, az_sorted, az_sorted + 2 * np.pi])  # (3U,) wraps around
@@ -78,12 +80,14 @@ def ray_permeability(rays: np.ndarray, cells: np.ndarray, low: np.ndarray, top: 
     while first < len(band):  # chunks of whole cells, ~_PAIRS_PER_CHUNK pairs each
         last = max(first + 1, int(np.searchsorted(bounds, bounds[first] - count[first] + _PAIRS_PER_CHUNK)))
         n = count[first:last]
-        cell = np.repeat(np.arange(last - first), n)  # (S,) cell of each pair, from `first`
-        j = np.repeat(start[first:last] - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))  # (S,) run entry
+        ends_at = np.cumsum(n)  # (C,) end of each cell's pairs
+        j = np.repeat(start[first:last] - (ends_at - n), n) + np.arange(int(ends_at[-1]))  # (S,) run entry
         slope = slope_ext[j]
-        through = (rho_ext[j] > beyond[first:last][cell]) & (slope > s_lo[first:last][cell])
-        through &= slope < s_hi[first:last][cell]
-        passes[first:last] = np.bincount(cell[through], minlength=last - first)
+        through = rho_ext[j] > np.repeat(beyond[first:last], n)  # (S,) the pair's cell thresholds, repeated
+        through &= slope > np.repeat(s_lo[first:last], n)
+        through &= slope < np.repeat(s_hi[first:last], n)
+        total = np.concatenate([[0], np.cumsum(through)])  # (S + 1,) passes before each pair
+        passes[first:last] = total[ends_at] - total[ends_at - n]
         first = last
     perm[band] = passes / np.maximum(passes + ends[band], 1)
     return perm

@@ -145,7 +145,9 @@ class EnsemblePredictor:
     as a single model's do), elevation and observed are the first member's. Models trained with different
     seeds make different mistakes on terrain none of them drove over; averaging their tau narrows that spread
     (a deep ensemble, Lakshminarayanan et al. 2017). When the members pillarize alike
-    (`GSATPredictor.pillar_settings`), a scan is pillarized once for all of them.
+    (`GSATPredictor.pillar_settings`), a scan is pillarized once for all of them; when they are also BN-folded
+    networks of one architecture (`gsat.predict.gsat_predictor`'s default), they run as one grouped forward
+    (`gsat.ensemble_net.GroupedEnsembleNet`: the same layers within float rounding, ~1.6x faster for three).
     """
 
     name = "gsat"
@@ -159,15 +161,49 @@ class EnsemblePredictor:
                 raise ValueError(f"ensemble members map different grids: {grid} and {m.grid}")
         self.members, self.grid = list(members), grid
         self.shared = all(m.pillar_settings() == members[0].pillar_settings() for m in members[1:])
+        self.grouped = None  # GroupedEnsembleNet of the members, where they can run as one
+        from gsat.ensemble_net import GroupedEnsembleNet, can_group
+
+        first = members[0]
+        if (self.shared and all(m.empty_unknown and m.device == first.device for m in members)
+                and can_group([m.net for m in members])):
+            self.grouped = GroupedEnsembleNet([m.net for m in members], [m.center for m in members]).to(first.device)
+            self.radii = np.array([max(m.radius, 1e-12) for m in members], dtype=np.float32)  # (K,)
 
     def predict(self, points: np.ndarray) -> LocalMap:
         """Averaged layers of one levelled scan (N, >=3)."""
+        if self.grouped is not None:
+            return self.predict_grouped(self.members[0].pillar_points(points))
         if self.shared:
             pp = self.members[0].pillar_points(points)
             maps = [m.predict_pillars(pp) for m in self.members]
         else:
             maps = [m.predict(points) for m in self.members]
         return average_maps(maps)
+
+
+    @torch.inference_mode()
+    def predict_grouped(self, pp: PillarPoints) -> LocalMap:
+        """Averaged layers of one scan's pillars from the grouped forward (= `average_maps` of the members' maps)."""
+        if len(pp.counts) == 0:
+            return layers_from_pillars(pp, np.zeros(0, np.float32), np.zeros(0, np.float32), 1.0)
+        net, dev = self.grouped, self.members[0].device
+        counts = torch.from_numpy(pp.counts.astype(np.int64)).to(dev)
+        offsets = torch.from_numpy(pp.pillar_terms()).to(dev)  # (P, 4..6)
+        if pp.points.shape[1] >= SLOT_MAJOR_POINTS:
+            rows, by_count, widths = pp.slot_order()
+            points_t = torch.from_numpy(np.take(pp.points, rows, axis=1).T).to(dev)  # (N, 3)
+            pillar = net.encode_pillar_points(points_t, offsets, counts, (torch.from_numpy(by_count).to(dev),
+                                                                          widths.tolist()))
+        else:
+            pillar = net.encode_pillar_points(torch.from_numpy(pp.points.T).to(dev), offsets, counts)  # (P, K C)
+        cells = torch.from_numpy(pp.cell_index()).to(dev)
+        tau, dist = net.cell_outputs(pillar, cells, offsets)  # (P, K) each
+        tau = tau.float().cpu().numpy().T  # (K, P)
+        anomaly = (dist.float().cpu().numpy() / self.radii).T  # (K, P) d / r of each member
+        k = np.float32(len(self.members))
+        # the means in `average_maps`' order (member by member, float32), d / r against 1 as in its normal layer
+        return layers_from_pillars(pp, tau.sum(axis=0) / k, anomaly.sum(axis=0) / k, 1.0)
 
 
 def average_maps(maps: list[LocalMap]) -> LocalMap:

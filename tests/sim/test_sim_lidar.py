@@ -209,3 +209,19 @@ def test_motion_distortion_moves_the_origin_per_column():
     assert last[0] == pytest.approx(10.0 - 1.0 * 1023 / 1024, abs=0.02)  # fired near the end of the sweep
     still = simulate_scan(caster, s, pose0, None, cfg, np.random.default_rng(1))
     assert still.points.reshape(1024, 64, 4)[-1, beam, 0] == pytest.approx(10.0, abs=1e-3)
+
+
+def test_slerp_rotations_is_scipys_slerp():
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from gsat.sim.lidar import slerp_rotations
+
+    rng = np.random.default_rng(0)
+    s = np.arange(512) / 512
+    for i, step in enumerate([0.3, 1e-7, 0.0, 2.5]):  # a turn, a tiny one, none, a large one [rad]
+        r0 = Rotation.random(random_state=i).as_matrix()
+        r1 = r0 @ Rotation.from_rotvec(step * rng.normal(size=3) / np.sqrt(3)).as_matrix()
+        ref = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([r0, r1])))(s).as_matrix()
+        got = slerp_rotations(r0, r1, s)
+        assert got.shape == (512, 3, 3)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
