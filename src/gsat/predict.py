@@ -51,6 +51,21 @@ def layers_from_pillars(pp: PillarPoints, tau: np.ndarray, distance: np.ndarray,
 SLOT_MAJOR_POINTS = 8192  # kept points from which the encoder's max runs slot-major (`PillarPoints.slot_order`)
 
 
+def encoder_inputs(pp: PillarPoints, device: torch.device) -> tuple:
+    """points (K, 3), offsets (P, 4..6), counts (P,) and slots (or None) for `encode_pillar_points` of compact pillars.
+
+    Many points (>= SLOT_MAJOR_POINTS): the points in slot-major order with their slots, whose max beats
+    segment_reduce; otherwise pillar-major (a view of `pp.points`).
+    """
+    counts = torch.from_numpy(pp.counts.astype(np.int64)).to(device)
+    offsets = torch.from_numpy(pp.pillar_terms()).to(device)
+    if pp.points.shape[1] < SLOT_MAJOR_POINTS:
+        return torch.from_numpy(pp.points.T).to(device), offsets, counts, None
+    rows, by_count, widths = pp.slot_order()
+    points_t = torch.from_numpy(np.take(pp.points, rows, axis=1).T).to(device)
+    return points_t, offsets, counts, (torch.from_numpy(by_count).to(device), widths.tolist())
+
+
 class GSATPredictor:
     """GSAT inference on one levelled scan (torch backend): tau head, d / r, d <= r, elevation."""
 
@@ -116,20 +131,13 @@ class GSATPredictor:
         """Layers of one scan's compact pillars (`pillar_points`); see `predict`."""
         if len(pp.counts) == 0:
             return layers_from_pillars(pp, np.zeros(0, np.float32), np.zeros(0, np.float32), self.radius)
-        counts = torch.from_numpy(pp.counts.astype(np.int64)).to(self.device)
         if self.empty_unknown and hasattr(self.net, "encode_pillar_points"):
-            offsets = torch.from_numpy(pp.pillar_terms()).to(self.device)  # (P, 4..6)
-            if pp.points.shape[1] >= SLOT_MAJOR_POINTS:  # many points: slot-major max beats segment_reduce
-                rows, by_count, widths = pp.slot_order()
-                points_t = torch.from_numpy(np.take(pp.points, rows, axis=1).T).to(self.device)  # (K, 3)
-                slots = (torch.from_numpy(by_count).to(self.device), widths.tolist())
-                pillar = self.net.encode_pillar_points(points_t, offsets, counts, slots)
-            else:
-                points_t = torch.from_numpy(pp.points.T).to(self.device)  # (K, 3) view of (3, K)
-                pillar = self.net.encode_pillar_points(points_t, offsets, counts)
+            points_t, offsets, counts, slots = encoder_inputs(pp, self.device)
+            pillar = self.net.encode_pillar_points(points_t, offsets, counts, slots)
             cells = torch.from_numpy(pp.cell_index()).to(self.device)  # (P,)
             _, tau, dist = self.net.cell_outputs(pillar, cells, self.center, offsets)  # (P,) each
             return layers_from_pillars(pp, tau.float().cpu().numpy(), dist.float().cpu().numpy(), self.radius)
+        counts = torch.from_numpy(pp.counts.astype(np.int64)).to(self.device)
         coords = torch.from_numpy(pp.coords.astype(np.int64)).to(self.device)
         coords = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)  # (P, 3) [0, ix, iy]
         feats = torch.from_numpy(pp.padded().features).to(self.device)
@@ -147,7 +155,7 @@ class EnsemblePredictor:
     (a deep ensemble, Lakshminarayanan et al. 2017). When the members pillarize alike
     (`GSATPredictor.pillar_settings`), a scan is pillarized once for all of them; when they are also BN-folded
     networks of one architecture (`gsat.predict.gsat_predictor`'s default), they run as one grouped forward
-    (`gsat.ensemble_net.GroupedEnsembleNet`: the same layers within float rounding, ~1.6x faster for three).
+    (`gsat.ensemble_net.GroupedEnsembleNet`: the same layers within float rounding, ~1.5x faster for three).
     """
 
     name = "gsat"
@@ -181,22 +189,14 @@ class EnsemblePredictor:
             maps = [m.predict(points) for m in self.members]
         return average_maps(maps)
 
-
     @torch.inference_mode()
     def predict_grouped(self, pp: PillarPoints) -> LocalMap:
         """Averaged layers of one scan's pillars from the grouped forward (= `average_maps` of the members' maps)."""
         if len(pp.counts) == 0:
             return layers_from_pillars(pp, np.zeros(0, np.float32), np.zeros(0, np.float32), 1.0)
         net, dev = self.grouped, self.members[0].device
-        counts = torch.from_numpy(pp.counts.astype(np.int64)).to(dev)
-        offsets = torch.from_numpy(pp.pillar_terms()).to(dev)  # (P, 4..6)
-        if pp.points.shape[1] >= SLOT_MAJOR_POINTS:
-            rows, by_count, widths = pp.slot_order()
-            points_t = torch.from_numpy(np.take(pp.points, rows, axis=1).T).to(dev)  # (N, 3)
-            pillar = net.encode_pillar_points(points_t, offsets, counts, (torch.from_numpy(by_count).to(dev),
-                                                                          widths.tolist()))
-        else:
-            pillar = net.encode_pillar_points(torch.from_numpy(pp.points.T).to(dev), offsets, counts)  # (P, K C)
+        points_t, offsets, counts, slots = encoder_inputs(pp, dev)
+        pillar = net.encode_pillar_points(points_t, offsets, counts, slots)  # (P, K C)
         cells = torch.from_numpy(pp.cell_index()).to(dev)
         tau, dist = net.cell_outputs(pillar, cells, offsets)  # (P, K) each
         tau = tau.float().cpu().numpy().T  # (K, P)

@@ -438,8 +438,8 @@ def column_poses(pose0: np.ndarray, pose1: np.ndarray | None, sensor: SensorMode
 def slerp_rotations(r0: np.ndarray, r1: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Rotations (S, 3, 3) r0 exp(s log(r0^T r1)) at fractions s (S,): the geodesic from r0 to r1 (= scipy's Slerp).
 
-    One axis-angle of the relative rotation, then Rodrigues' formula for all fractions as arrays (a scipy
-    `Slerp` of 512 columns costs ~0.8 ms a scan; this a fifth of it).
+    One axis-angle of the relative rotation, then Rodrigues' formula for all fractions as arrays (scipy's
+    `Slerp` of 512 columns: ~0.5 ms a scan; this a quarter of it).
     """
     r0 = Rotation.from_matrix(r0).as_matrix()  # orthonormalized, as Slerp's quaternions are
     omega = Rotation.from_matrix(r0.T @ r1).as_rotvec()  # (3,) [rad]
