@@ -60,8 +60,8 @@ def ray_permeability(rays: np.ndarray, cells: np.ndarray, low: np.ndarray, top: 
     useful = np.flatnonzero((rho32 > beyond.min()) & (slope32 > s_lo.min()) & (slope32 < s_hi.max()))
     if len(useful) == 0:
         return perm
-    good = np.flatnonzero(good)[useful]  # (U,) rows of the useful rays in `rays`
-    az = np.arctan2(y[good], x[good])  # (U,) azimuth of each ray [rad]
+    rows = np.flatnonzero(good)[useful]  # (U,) rows of the useful rays in `rays`
+    az = np.arctan2(y[rows], x[rows])  # (U,) azimuth of each ray [rad]
     by_az = np.argsort(az)  # ties in any order: each pair is tested on its own
     order, az_sorted = useful[by_az], az[by_az]  # rays by azimuth
     az_ext = np.concatenate([az_sorted - 2 * np.pi, az_sorted, az_sorted + 2 * np.pi])  # (3U,) wraps around
