@@ -33,7 +33,7 @@ from gsat.sim.world import WorldMesh
 
 PUDDLE = 31
 EPS = 1e-3  # [m] re-cast rays start this far beyond their last hit
-MIN_RAYS_PER_THREAD = 4096  # smaller batches are cast in the calling thread alone (~1 ms of rays or less)
+MIN_RAYS_PER_THREAD = 1024  # smaller batches are cast in the calling thread alone (~0.2 ms of rays or less)
 
 
 def cast_threads() -> int:
