@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
+from gsat.nav_stats import paired_comparison
 from gsat.navigate import (
     TrialParams,
     bush_patches,
@@ -17,6 +18,7 @@ from gsat.navigate import (
     make_trials,
     nav_world,
     navigate,
+    paired_comparisons,
     prepare_nav_models,
     rigid_obstacles_near,
     summarise,
@@ -104,7 +106,8 @@ def test_short_truth_mission_in_a_small_world_succeeds_and_reports(tmp_path):
     assert out["truth_success"] == 1 and out["truth_collisions_mean"] == 0.0
     assert not out["trials_from_cache"] and len(list((tmp_path / "trials").glob("trials-*.json"))) == 1
     assert out["truth_path_length_m"] > 6.0 and 0 < out["truth_time_s"] < 60.0
-    assert "| Ground truth | 1/1 | 0.0 |" in out["table"]
+    assert "| Ground truth | 1/1 | 0.21-1.00 | 0.0 |" in out["table"]
+    assert out["truth_success_ci95"] == pytest.approx([0.207, 1.0], abs=1e-3) and out["paired"] == {}
     saved = json.loads((tmp_path / "nav.json").read_text())
     assert saved["world_seed"] == 3 and saved["per_trial"][0]["success"] is True
     assert saved["trial_specs"][0]["patch_area_m2"] >= SHORT.min_patch_area
@@ -377,10 +380,15 @@ def test_summary_and_table_iii():
     assert s["collided_with"] == "rubble:4"
     table = table_iii({"dem-trav": s, "gsat": summarise(res[:1])})
     lines = table.splitlines()
-    assert lines[0].startswith("| Method | Success | Avg. collisions")
-    assert lines[2] == "| DEM-Trav | 2/3 | 1.3 | 21.0 | 45.0 | 4/10, 6.6 |"
-    assert lines[3] == "| GSAT (ours) | 1/1 | 0.0 | 20.0 | 40.0 | 10/10, 0.2 |"
+    assert s["success_ci95"] == pytest.approx([0.208, 0.939], abs=1e-3)  # Wilson, 2 of 3
+    assert lines[0].startswith("| Method | Success | 95 % CI | Avg. collisions")
+    assert lines[2] == "| DEM-Trav | 2/3 | 0.21-0.94 | 1.3 | 21.0 | 45.0 | 4/10, 6.6 |"
+    assert lines[3] == "| GSAT (ours) | 1/1 | 0.21-1.00 | 0.0 | 20.0 | 40.0 | 10/10, 0.2 |"
     assert "| - | - |" in table_iii({"lesta": summarise([res[1]])})
+    paired = paired_comparisons({"dem-trav": res, "gsat": res[::-1]})  # gsat is the reference
+    assert list(paired) == ["gsat_vs_dem-trav"]
+    assert paired["gsat_vs_dem-trav"]["only_a_succeeded"] == 0 and paired["gsat_vs_dem-trav"]["trials"] == 3
+    assert paired_comparisons({"gsat": res}) == {}
 
 
 def test_prepare_records_husky_drives_and_splits(tmp_path, monkeypatch):
@@ -520,3 +528,15 @@ def test_gsat_method_of_several_checkpoints_is_their_ensemble(monkeypatch):
     assert isinstance(ens, EnsemblePredictor) and len(ens.members) == 2 and ens.grid == map_grid()
     assert [p for p, _ in loaded[1:]] == ["runs/a/best.pt", "runs/b/best.pt"]
     assert all(g == map_grid() for _, g in loaded)  # every member on the benchmark's grid
+
+
+def test_cli_prints_the_paired_comparisons(monkeypatch, capsys):
+    from gsat.cli import main
+
+    comp = paired_comparison([True, True, False], [False, True, False], [0, 1, 2], [1, 1, 0])
+    result = {"table": "T\n", "methods": ["dem-trav", "gsat"], "paired": {"gsat_vs_dem-trav": comp}}
+    monkeypatch.setattr("gsat.navigate.navigate", lambda **kw: result)
+    assert main(["navigate", "--all", "--trials", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "gsat vs dem-trav on the same 3 trials: only gsat succeeded in 1, only dem-trav in 0" in out
+    assert "collided less in 1, more in 1" in out

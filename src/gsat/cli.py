@@ -356,6 +356,7 @@ def cmd_bench(args) -> int:
 
 def cmd_navigate(args) -> int:
     """Closed-loop DWA navigation benchmark in the simulator (paper Table III); --prepare trains the models first."""
+    from gsat.nav_stats import comparison_line
     from gsat.navigate import TrialParams, navigate, prepare_nav_models, split_nav_overrides
 
     if args.prepare:
@@ -395,6 +396,8 @@ def cmd_navigate(args) -> int:
     for name in result.get("methods", []):
         print(f"{name}: failures {result.get(f'{name}_reasons') or '-'}; collisions with "
               f"{result.get(f'{name}_collided_with') or '-'}")
+    for key, comp in (result.get("paired") or {}).items():
+        print(comparison_line(*key.split("_vs_", 1), comp))
     if "audit_table" in result:
         print("\nLocal maps against the truth (single scans; false obstacles / missed obstacles; median anomaly, "
               "GSAT's d / r, of the free / blocked cells):\n"

@@ -65,6 +65,7 @@ from tqdm import tqdm
 
 from gsat import usable_cores
 from gsat.bev import Grid
+from gsat.nav_stats import paired_comparison, wilson_interval
 from gsat.sim.config import husky_defaults, sim_config
 from gsat.sim.lidar import Raycaster, sensor_model
 from gsat.sim.nav import (
@@ -671,10 +672,12 @@ def summarise(results: list[TrialResult]) -> dict:
 
     reasons = Counter(r.reason for r in results)
     hit = Counter(name for r in results for name in r.collision_with)
+    lo, hi = wilson_interval(len(ok), n)
     return {
         "success": len(ok),
         "trials": n,
         "success_rate": round(len(ok) / max(n, 1), 3),
+        "success_ci95": [round(lo, 3), round(hi, 3)],  # Wilson score interval of the success rate
         "collisions_mean": mean([r.collisions for r in results]),
         "collisions_total": int(sum(r.collisions for r in results)),
         "path_length_m": mean([r.path_length for r in ok]),
@@ -686,18 +689,32 @@ def summarise(results: list[TrialResult]) -> dict:
     }
 
 
+def paired_comparisons(results: dict[str, list[TrialResult]]) -> dict[str, dict]:
+    """GSAT (else the first method) against each other method on the same trials (`gsat.nav_stats`)."""
+    names = list(results)
+    if len(names) < 2:
+        return {}
+    ref = "gsat" if "gsat" in results else names[0]
+    a = results[ref]
+    return {f"{ref}_vs_{name}": paired_comparison([r.success for r in a], [r.success for r in b],
+                                                  [r.collisions for r in a], [r.collisions for r in b])
+            for name, b in results.items() if name != ref}
+
+
 def table_iii(summaries: dict[str, dict], paper: bool = True) -> str:
-    """Markdown Table III: success N/trials, average collisions, path length, time per method."""
-    head = "| Method | Success | Avg. collisions | Path length [m] | Time [s] |"
+    """Markdown Table III: success N/trials (and its 95 % interval), average collisions, path length, time."""
+    head = "| Method | Success | 95 % CI | Avg. collisions | Path length [m] | Time [s] |"
     if paper:
         head += " Paper (success, collisions) |"
-    rows = [head, "|" + "---|" * (6 if paper else 5)]
+    rows = [head, "|" + "---|" * (7 if paper else 6)]
     for name, s in summaries.items():
 
         def fmt(v, spec: str) -> str:
             return "-" if v is None else format(v, spec)
 
-        row = (f"| {LABELS.get(name, name)} | {s['success']}/{s['trials']} | {fmt(s['collisions_mean'], '.1f')} | "
+        lo, hi = s.get("success_ci95") or wilson_interval(s["success"], s["trials"])
+        row = (f"| {LABELS.get(name, name)} | {s['success']}/{s['trials']} | {lo:.2f}-{hi:.2f} | "
+               f"{fmt(s['collisions_mean'], '.1f')} | "
                f"{fmt(s['path_length_m'], '.1f')} | {fmt(s['time_s'], '.1f')} |")
         if paper:
             ref = PAPER.get(name)
@@ -993,6 +1010,7 @@ def navigate(
         out.update({f"{name}_corrected_cells": int(corrected[name]) for name in names})
     steps = sum(r["steps"] for r in per_trial)
     out["table"] = table_iii(summaries)
+    out["paired"] = paired_comparisons(results)
     if audit:
         tables = {name: setup.audit_table(name, audit_sums.get(name)) for name in names}
         out.update({f"{name}_map_audit": t for name, t in tables.items()})
