@@ -16,6 +16,7 @@ from gsat.bev import (
     crop_points,
     feature_spread,
     local_ground,
+    local_slope,
     pillar_points,
     pillarize,
     point_counts,
@@ -484,3 +485,42 @@ def test_pillar_points_with_the_permeability_add_it_as_a_per_pillar_column_after
     only = pillar_points(cloud, grid, seed=1, permeability=True)  # without the ground: column 7
     np.testing.assert_array_equal(only.point_features()[:, N_FEATURES], pp.permeability[kpid])
     assert feature_spread(True, True).shape == (3, 9) and not feature_spread(True, True)[:, 8].any()
+
+
+def test_local_slope_recovers_a_plane_and_needs_enough_cells():
+    grid = Grid.centered(3.0, 3.0, 0.15)  # 20 x 20 cells
+    ix, iy = np.meshgrid(np.arange(20), np.arange(20), indexing="ij")
+    cx, cy = grid.cell_centers()
+    z = 0.3 * cx[ix] - 0.4 * cy[iy] + 1.0  # tan(slope) = 0.5
+    cells = (ix * 20 + iy).reshape(-1)
+    slope = local_slope(cells, z.reshape(-1).astype(np.float32), grid, radius=0.45)
+    assert slope.dtype == np.float32 and slope.shape == (400,)
+    np.testing.assert_allclose(slope, 0.5, atol=1e-5)  # exact plane: every window, the edges' partial ones too
+    flat = local_slope(cells, np.full(400, -0.7, np.float32), grid, radius=0.45)
+    np.testing.assert_allclose(flat, 0.0, atol=1e-6)
+    # A lone pillar, and a row of pillars (no slope across it), give no estimate.
+    lone = local_slope(np.array([5 * 20 + 5]), np.float32([0.2]), grid, radius=0.45)
+    row = np.arange(20) * 20 + 10  # ix = 0..19 at iy = 10: one line of cells
+    line = local_slope(row, (0.5 * cx).astype(np.float32), grid, radius=0.45)
+    np.testing.assert_array_equal(lone, [0.0])
+    np.testing.assert_array_equal(line, np.zeros(20, np.float32))
+
+
+def test_pillar_points_with_the_slope_add_it_as_the_last_per_pillar_column():
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(-1.4, 1.4, (6000, 2))
+    cloud = np.c_[xy, 0.25 * xy[:, 0] + rng.uniform(0.0, 0.01, 6000)].astype(np.float32)  # a 14 deg ramp
+    grid = Grid.centered(3.0, 3.0, 0.15)
+    plain = pillar_points(cloud, grid, seed=1, permeability=True)
+    pp = pillar_points(cloud, grid, seed=1, permeability=True, slope_radius=0.45)
+    assert pp.n_features == N_FEATURES + 2 and pp.pillar_terms().shape == (len(pp.counts), 6)
+    np.testing.assert_array_equal(pp.points, plain.points)
+    f = pp.point_features()
+    np.testing.assert_array_equal(f[:, :N_FEATURES + 1], plain.point_features())  # eq. 4 and the permeability first
+    kpid = np.repeat(np.arange(len(pp.counts)), pp.counts)
+    np.testing.assert_array_equal(f[:, N_FEATURES + 1], pp.slope[kpid])  # constant over a pillar
+    assert abs(float(np.median(pp.slope)) - 0.25) < 0.02  # the lowest points of each cell lie on the ramp
+    assert pp.padded().features.shape[2] == N_FEATURES + 2
+    assert feature_spread(True, True, True).shape == (3, 10) and not feature_spread(True, True, True)[:, 8:].any()
+    empty = pillar_points(np.zeros((0, 3), np.float32), grid, slope_radius=0.45)
+    assert empty.padded().features.shape == (0, M, N_FEATURES + 1)

@@ -27,11 +27,12 @@ def _member(seed: int, **model) -> GSATPredictor:
     center = 0.1 * torch.randn(net.latent_dim)
     cfg = ModelConfig(**model)
     return fused_predictor(GSATPredictor(net.eval(), center, 0.5 + seed, GRID, ground_radius=cfg.ground_radius,
-                                         permeability=cfg.permeability))
+                                         permeability=cfg.permeability, slope_radius=cfg.slope_radius))
 
 
 @pytest.mark.parametrize("model", [{}, {"cell_skip": "none"}, {"cell_skip": "stats"},
-                                   {"latent_activation": False}, {"ground_radius": 0.45, "permeability": True}])
+                                   {"latent_activation": False}, {"ground_radius": 0.45, "permeability": True},
+                                   {"permeability": True, "slope_radius": 0.45}])
 def test_each_member_gets_its_own_networks_outputs(model):
     members = [_member(s, **model) for s in (0, 1, 2)]
     scan = synthetic_scan(seed=3, n_ground=20_000, max_range=5.0)

@@ -45,13 +45,14 @@ def _randomize_bn(net: torch.nn.Module, seed: int = 0) -> None:
 
 
 def _checkpoint(path, length: float = 6.0, seed: int = 0, cell_skip: str | None = None, ground_radius: float = 0.0,
-                permeability: bool = False):
+                permeability: bool = False, slope_radius: float = 0.0):
     """A minimal gsat checkpoint (model, hypersphere, config, grid, epoch) of an untrained network."""
     cfg = Config()
     if cell_skip is not None:
         cfg.model.cell_skip = cell_skip
     cfg.model.ground_radius = ground_radius
     cfg.model.permeability = permeability
+    cfg.model.slope_radius = slope_radius
     cfg.grid.length_x = cfg.grid.length_y = length
     grid = Grid.centered(length, length, cfg.grid.resolution)
     torch.manual_seed(seed)
@@ -140,15 +141,19 @@ def test_onnx_export_of_a_checkpoint_matches_torch_and_carries_metadata(tmp_path
         export_onnx(ckpt, tmp_path / "old.onnx", opset=13)
 
 
-@pytest.mark.parametrize(("ground_radius", "permeability"), [(0.0, False), (0.6, False), (0.6, True)])
-def test_onnx_predictor_equals_gsat_predictor(tmp_path, ground_radius, permeability):
-    ckpt = _checkpoint(tmp_path / "last.pt", seed=2, ground_radius=ground_radius, permeability=permeability)
+@pytest.mark.parametrize(("ground_radius", "permeability", "slope_radius"),
+                         [(0.0, False, 0.0), (0.6, False, 0.0), (0.6, True, 0.0), (0.0, True, 0.45)])
+def test_onnx_predictor_equals_gsat_predictor(tmp_path, ground_radius, permeability, slope_radius):
+    ckpt = _checkpoint(tmp_path / "last.pt", seed=2, ground_radius=ground_radius, permeability=permeability,
+                       slope_radius=slope_radius)
     torch_pred = GSATPredictor.from_checkpoint(ckpt)  # trained grid, unfused network
-    assert torch_pred.net.pillar_encoder.linear.in_features == 7 + (ground_radius > 0) + permeability
+    n_in = 7 + (ground_radius > 0) + permeability + (slope_radius > 0)
+    assert torch_pred.net.pillar_encoder.linear.in_features == n_in
     export_onnx(ckpt, tmp_path / "gsat.onnx", points=synthetic_scan(seed=0, n_ground=15000, max_range=5.0))
     onnx_pred = OnnxPredictor(tmp_path / "gsat.onnx")
     assert onnx_pred.grid == torch_pred.grid and onnx_pred.radius == pytest.approx(torch_pred.radius)
     assert onnx_pred.ground_radius == ground_radius and onnx_pred.permeability == permeability
+    assert onnx_pred.slope_radius == slope_radius and torch_pred.slope_radius == slope_radius
     for seed in (5, 6):  # scans the export never saw (another number of pillars)
         pts = synthetic_scan(seed=seed, n_ground=12000, max_range=5.0, height=1.0)
         want = torch_pred.predict(pts)
@@ -213,21 +218,25 @@ def test_onnx_matches_torch_on_the_real_rellis_scan(tmp_path, rellis_scan):
                        GSATPredictor.from_checkpoint(ckpt, grid).predict(pts), atol=1e-4)
 
 
-@pytest.mark.parametrize(("cell_skip", "ground_radius", "permeability"),
-                         [("none", 0.0, False), ("pillar", 0.0, False), ("stats", 0.0, False), ("pillar", 0.45, False),
-                          ("stats", 0.45, False), ("pillar", 0.0, True), ("pillar", 0.45, True)])
-def test_compact_encoder_and_cell_outputs_equal_the_padded_dense_path(cell_skip, ground_radius, permeability):
+@pytest.mark.parametrize(("cell_skip", "ground_radius", "permeability", "slope_radius"),
+                         [("none", 0.0, False, 0.0), ("pillar", 0.0, False, 0.0), ("stats", 0.0, False, 0.0),
+                          ("pillar", 0.45, False, 0.0), ("stats", 0.45, False, 0.0), ("pillar", 0.0, True, 0.0),
+                          ("pillar", 0.45, True, 0.0), ("pillar", 0.45, True, 0.45), ("stats", 0.0, False, 0.45)])
+def test_compact_encoder_and_cell_outputs_equal_the_padded_dense_path(cell_skip, ground_radius, permeability,
+                                                                       slope_radius):
     torch.manual_seed(4)
     grid = Grid.centered(4.5, 3.0, 0.15)
-    n_in = 7 + (ground_radius > 0) + permeability
-    net = GSATNet(grid.nx, grid.ny, in_features=n_in, cell_skip=cell_skip, permeability=permeability).eval()
+    n_in = 7 + (ground_radius > 0) + permeability + (slope_radius > 0)
+    net = GSATNet(grid.nx, grid.ny, in_features=n_in, cell_skip=cell_skip, permeability=permeability,
+                  slope=slope_radius > 0).eval()
     _randomize_bn(net, 4)
     fused = fuse_for_inference(net)
     center = torch.randn(net.latent_dim)
     from gsat.bev import pillar_points
 
     pp = pillar_points(synthetic_scan(seed=3, n_ground=20000, max_range=3.0, height=1.0), grid,
-                       ground_radius=ground_radius, permeability=permeability)
+                       ground_radius=ground_radius, permeability=permeability, slope_radius=slope_radius)
+    assert not slope_radius or (pp.slope > 0.05).sum() > 20  # the wavy ground and the boxes' sides
     assert pp.counts.max() == 32 and pp.counts.min() == 1  # capped and single-point pillars
     assert not permeability or (pp.permeability > 0).sum() > 20
     pil = pp.padded()

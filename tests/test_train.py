@@ -79,21 +79,25 @@ def test_one_epoch_lowers_the_loss(cache, tmp_path):
     assert after < 0.95 * before, (before, after)
 
 
-@pytest.mark.parametrize(("ground_radius", "permeability"), [(0.6, False), (0.6, True)])
-def test_the_extra_point_features_train_and_map(cache, tmp_path, ground_radius, permeability):
+@pytest.mark.parametrize(("ground_radius", "permeability", "slope_radius"),
+                         [(0.6, False, 0.0), (0.6, True, 0.0), (0.0, True, 0.45)])
+def test_the_extra_point_features_train_and_map(cache, tmp_path, ground_radius, permeability, slope_radius):
     from gsat.predict import GSATPredictor
 
     cfg = tiny_cfg()
     cfg.model.ground_radius, cfg.model.permeability = ground_radius, permeability
-    n_in = 7 + (ground_radius > 0) + permeability
+    cfg.model.slope_radius = slope_radius
+    n_in = 7 + (ground_radius > 0) + permeability + (slope_radius > 0)
     train(cache, ["00"], ["01"], tmp_path / "run", cfg, device="cpu", epochs=1, progress=False)
     net, _ = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))
     assert net.pillar_encoder.linear.in_features == n_in
     item = SampleDataset(cache, ["01"], sample_params(cfg, model_grid(cfg), train=True))[0]
-    assert item.pillars.n_features == n_in and item.pillars.ground is not None
+    assert item.pillars.n_features == n_in and (item.pillars.ground is not None) == (ground_radius > 0)
     assert (item.pillars.permeability is not None) == permeability
+    assert (item.pillars.slope is not None) == (slope_radius > 0)
     pred = GSATPredictor.from_checkpoint(tmp_path / "run" / "last.pt")
     assert pred.ground_radius == ground_radius and pred.permeability == permeability
+    assert pred.slope_radius == slope_radius
     scan = np.load(sorted((cache / "01").glob("*.npz"))[0])["points"]
     layers = pred.predict(scan)
     assert np.isfinite(layers.traversability[layers.observed]).all() and layers.observed.sum() > 100

@@ -16,23 +16,25 @@ _SPREAD = np.array([[1, 0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 1, 0, 0], [0, 0, 1, 0, 0
 
 
 @lru_cache(maxsize=4)
-def feature_spread(ground: bool = False, permeability: bool = False) -> np.ndarray:
+def feature_spread(ground: bool = False, permeability: bool = False, slope: bool = False) -> np.ndarray:
     """(3, F) float32 spreading a point's [x_l, y_l, z] to its feature columns (the rest are per-pillar terms).
 
     Columns: eq. 4's 7; then z - ground (z spread, the ground subtracted per pillar) with `ground`; then the
-    pillar's ray permeability (a per-pillar constant, nothing spread) with `permeability`. Read-only, cached.
+    pillar's ray permeability with `permeability` and its local ground slope with `slope` (per-pillar
+    constants, nothing spread). Read-only, cached.
     """
-    cols = [_SPREAD] + ([np.float32([[0], [0], [1]])] if ground else []) + ([np.zeros((3, 1), np.float32)]
-                                                                          if permeability else [])
+    constants = int(bool(permeability)) + int(bool(slope))
+    cols = [_SPREAD] + ([np.float32([[0], [0], [1]])] if ground else []) + ([np.zeros((3, constants), np.float32)]
+                                                                          if constants else [])
     spread = np.ascontiguousarray(np.concatenate(cols, axis=1))
     spread.setflags(write=False)
     return spread
 
 
-def n_point_features(ground_radius: float, permeability: bool = False) -> int:
+def n_point_features(ground_radius: float, permeability: bool = False, slope_radius: float = 0.0) -> int:
     """Point features per point: 7 (eq. 4), + 1 when ground_radius > 0 (height above the local ground), + 1
-    with the ray permeability (`gsat.permeability`)."""
-    return N_FEATURES + (ground_radius > 0) + bool(permeability)
+    with the ray permeability (`gsat.permeability`), + 1 when slope_radius > 0 (the local ground slope)."""
+    return N_FEATURES + (ground_radius > 0) + bool(permeability) + (slope_radius > 0)
 
 
 class GridAlignmentError(ValueError):
@@ -236,19 +238,21 @@ class PillarPoints:
     _cells: np.ndarray | None = field(default=None, repr=False)  # (P,) int64 linear index, see `cell_index`
     ground: np.ndarray | None = None  # (P,) float32 local ground height [m] (`local_ground`): feature z - ground
     permeability: np.ndarray | None = None  # (P,) float32 ray permeability in [0, 1] (`gsat.permeability`)
+    slope: np.ndarray | None = None  # (P,) float32 tan of the local ground slope (`local_slope`)
 
     @property
     def n_features(self) -> int:
-        """Point features per point: 7 (eq. 4), + the height above the local ground, + the permeability."""
-        return N_FEATURES + (self.ground is not None) + (self.permeability is not None)
+        """Point features per point: 7 (eq. 4), + the height above the local ground, + the permeability, + the
+        local slope."""
+        return N_FEATURES + (self.ground is not None) + (self.permeability is not None) + (self.slope is not None)
 
     def pillar_terms(self) -> np.ndarray:
-        """Per-pillar constants (P, 4..6) float32 [-mean x_l, -mean y_l, -mean z, sigma_z(, -ground)(, perm)].
+        """Per-pillar constants (P, 4..7) float32 [-mean x_l, -mean y_l, -mean z, sigma_z(, -ground)(, perm)(, slope)].
 
         A point's features are [x_l, y_l, z] spread to their columns plus these (`point_features`), which
         lets the BN-folded encoder split its linear layer into a per-point and a per-pillar term.
         """
-        extra = [v[:, None] for v in (None if self.ground is None else -self.ground, self.permeability)
+        extra = [v[:, None] for v in (None if self.ground is None else -self.ground, self.permeability, self.slope)
                  if v is not None]
         return np.concatenate([self.offsets, *extra], axis=1) if extra else self.offsets
 
@@ -268,7 +272,7 @@ class PillarPoints:
             return np.zeros((0, nf), np.float32) if out is None else out
         table = np.zeros((n_pil, nf), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0 (z) (0)]
         table[:, 3:] = self.pillar_terms()
-        spread = feature_spread(self.ground is not None, self.permeability is not None)
+        spread = feature_spread(self.ground is not None, self.permeability is not None, self.slope is not None)
         kpid = np.repeat(np.arange(n_pil), self.counts.astype(np.int64))  # (K,) pillar of each kept point
         # Rows (K, F) = table[kpid] + [xl yl z] @ spread by BLAS (exact: products with 1 and 0), in blocks
         # small enough that OpenBLAS stays on this thread (its spinning helpers stall a loaded machine).
@@ -286,7 +290,7 @@ class PillarPoints:
 
     def padded(self) -> Pillars:
         """The zero-padded pillar tensor (P, M, F) of eq. 4: [x_l, y_l, z, x_l - mean, y_l - mean, z - mean, sigma]
-        (and z - ground with `ground`, the permeability with `permeability`)."""
+        (and z - ground with `ground`, the permeability with `permeability`, the slope with `slope`)."""
         m, n_pil, nf = self.max_points, len(self.counts), self.n_features
         if n_pil == 0:
             return Pillars(np.zeros((0, m, nf), np.float32), self.coords, self.counts, self.grid)
@@ -333,6 +337,7 @@ def pillar_points(
     seed: int | np.random.Generator | None = 0,
     ground_radius: float = 0.0,
     permeability: bool = False,
+    slope_radius: float = 0.0,
 ) -> PillarPoints:
     """Crop points (N, >=3) to the grid and z range, group them into pillars, keep a seeded random subset of M.
 
@@ -341,7 +346,8 @@ def pillar_points(
     in the input: a permuted cloud gives the same pillars bit for bit (`point_ranks`). ground_radius > 0 [m]
     also gives each pillar its local ground height (`local_ground`, the feature z - ground); `permeability`
     its ray permeability (`gsat.permeability`: every finite point of `points` is a ray from the sensor at the
-    origin, so the points must be in the levelled sensor frame).
+    origin, so the points must be in the levelled sensor frame); slope_radius > 0 [m] its local ground slope
+    (`local_slope`; levelled points, z up).
     """
     m = int(max_points)
     nx, ny, res = grid.nx, grid.ny, grid.resolution
@@ -355,7 +361,8 @@ def pillar_points(
         return PillarPoints(np.zeros((3, 0), np.float32), np.zeros(0, np.int32), np.zeros((0, 2), np.int32),
                             np.zeros((0, 4), np.float32), np.zeros(0, np.float32), grid, m,
                             ground=np.zeros(0, np.float32) if ground_radius > 0 else None,
-                            permeability=np.zeros(0, np.float32) if permeability else None)
+                            permeability=np.zeros(0, np.float32) if permeability else None,
+                            slope=np.zeros(0, np.float32) if slope_radius > 0 else None)
 
     # Cell index as in Grid.cell_index (float32), capped against rounding just below x_max. Only the
     # cropped points' keys are used, so garbage (and silenced warnings) from NaN or far points do not matter.
@@ -406,11 +413,13 @@ def pillar_points(
         top = top[cells]  # (P,) highest z [m]
     else:
         top = np.maximum.reduceat(pts[2], starts)
-    ground = perm = None
-    if ground_radius > 0 or permeability:
+    ground = perm = slope = None
+    if ground_radius > 0 or permeability or slope_radius > 0:
         low = np.minimum.reduceat(pts[2], starts)  # (P,) lowest z [m] of each pillar, before the cap
     if ground_radius > 0:
         ground = local_ground(cells, low, grid, ground_radius)
+    if slope_radius > 0:
+        slope = local_slope(cells, low, grid, slope_radius)
     if permeability:
         from gsat.permeability import PERMEABILITY_FLOOR, ray_permeability
 
@@ -432,7 +441,7 @@ def pillar_points(
     coords = np.empty((n_pil, 2), dtype=np.int32)  # [ix, iy] by // and - (np.divmod is not vectorized)
     coords[:, 0] = cells // ny
     coords[:, 1] = cells - coords[:, 0] * ny
-    return PillarPoints(pts, kept_counts.astype(np.int32), coords, offsets, top, grid, m, cells, ground, perm)
+    return PillarPoints(pts, kept_counts.astype(np.int32), coords, offsets, top, grid, m, cells, ground, perm, slope)
 
 
 def local_ground(cells: np.ndarray, z_low: np.ndarray, grid: Grid, radius: float) -> np.ndarray:
@@ -449,6 +458,48 @@ def local_ground(cells: np.ndarray, z_low: np.ndarray, grid: Grid, radius: float
     dense[cells] = z_low
     low = minimum_filter(dense.reshape(grid.nx, grid.ny), size=2 * half + 1, mode="constant", cval=np.inf)
     return low.reshape(-1)[cells]
+
+
+SLOPE_MIN_CELLS = 6  # occupied cells a slope window needs; fewer: slope 0 (no estimate)
+
+
+def local_slope(cells: np.ndarray, z_low: np.ndarray, grid: Grid, radius: float) -> np.ndarray:
+    """Local ground slope (P,) float32 (tan, >= 0) of pillars: a least-squares plane z = a + b u + c v through the
+    lowest z z_low (P,) of the occupied cells in a square of half-width radius [m] around each pillar; |(b, c)|.
+
+    cells (P,) are the pillars' linear indices ix * ny + iy. The nine window sums of the normal equations come
+    from separable correlations of the dense occupancy and z rasters, so the cost does not grow with P. A window
+    with fewer than SLOPE_MIN_CELLS occupied cells, or all of them on one line, gives 0.
+    """
+    from scipy.ndimage import correlate1d  # local: keeps `import gsat.bev` light
+
+    half = max(1, int(round(radius / grid.resolution)))  # [cells]
+    u = np.arange(-half, half + 1, dtype=np.float64) * grid.resolution  # (2h+1,) [m] neighbour offsets
+    one = np.ones_like(u)
+    occ = np.zeros(grid.nx * grid.ny)
+    occ[cells] = 1.0
+    z = np.zeros(grid.nx * grid.ny)
+    z[cells] = z_low
+    occ, z = occ.reshape(grid.nx, grid.ny), z.reshape(grid.nx, grid.ny)
+
+    def window_sum(a: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
+        """sum over the window of a(neighbour) kx(du) ky(dv), at the pillars (P,)."""
+        out = correlate1d(correlate1d(a, kx, axis=0, mode="constant"), ky, axis=1, mode="constant")
+        return out.reshape(-1)[cells]
+
+    n, su, sv = window_sum(occ, one, one), window_sum(occ, u, one), window_sum(occ, one, u)
+    suu, svv, suv = window_sum(occ, u * u, one), window_sum(occ, one, u * u), window_sum(occ, u, u)
+    sz, suz, svz = window_sum(z, one, one), window_sum(z, u, one), window_sum(z, one, u)
+    # centred normal equations for (b, c): [[Cuu Cuv] [Cuv Cvv]] (b, c) = (Cuz, Cvz)
+    nn = np.maximum(n, 1.0)
+    cuu, cvv, cuv = suu - su * su / nn, svv - sv * sv / nn, suv - su * sv / nn
+    cuz, cvz = suz - su * sz / nn, svz - sv * sz / nn
+    det = cuu * cvv - cuv * cuv  # [m^4]
+    ok = (n >= SLOPE_MIN_CELLS) & (det > 1e-3 * grid.resolution**4 * np.maximum(n, 1.0) ** 2)
+    safe = np.where(ok, det, 1.0)
+    b = (cuz * cvv - cvz * cuv) / safe
+    c = (cvz * cuu - cuz * cuv) / safe
+    return np.where(ok, np.hypot(b, c), 0.0).astype(np.float32)
 
 
 def pillarize(

@@ -81,6 +81,9 @@ class ModelConfig:
     # a further point feature, each pillar's ray permeability (`gsat.permeability`: the share of the scan's rays
     # that pass through the cell's occupied height band; rocks stop them, foliage does not); false: the paper
     permeability: bool = False
+    # > 0: a further point feature, each pillar's local ground slope (tan of a least-squares plane through the
+    # lowest z of the occupied cells within this half-width [m], `gsat.bev.local_slope`); 0: the paper
+    slope_radius: float = 0.0  # [m]
     empty_cells_unknown: bool = True  # maps mark cells without points unknown
 
 
@@ -313,6 +316,8 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("model.backbone_convs must be >= 0 and model.backbone_dilation >= 1")
     if cfg.model.ground_radius < 0:
         raise ConfigError("model.ground_radius: must be >= 0 [m] (0: the paper's 7 point features)")
+    if cfg.model.slope_radius < 0:
+        raise ConfigError("model.slope_radius: must be >= 0 [m] (0: no slope feature, as the paper)")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 0:
         raise ConfigError("train.batch_size must be >= 1 and train.epochs >= 0")
     if cfg.train.average_epochs < 0:

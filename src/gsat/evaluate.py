@@ -248,7 +248,7 @@ def class_rows(counts: dict) -> dict:
 def pillar_inputs(cfg) -> tuple:
     """The config values that decide a sample's pillars and input features (equal for an ensemble's members)."""
     m = cfg.model
-    return (cfg.grid, cfg.pillars, m.permeability, m.ground_radius, m.empty_cells_unknown)
+    return (cfg.grid, cfg.pillars, m.permeability, m.ground_radius, m.slope_radius, m.empty_cells_unknown)
 
 
 def checkpoint_config(ckpt_config: dict, config_path: str | Path | None = None, overrides: list[str] | None = None):

@@ -165,7 +165,8 @@ class FusedGSATNet(nn.Module):
         # With the feature z - ground: + w_g z per point and w_g (-ground) per pillar; the permeability is a
         # per-pillar constant (`gsat.bev.feature_spread`).
         w = self.point_linear.weight.detach()  # (C, F)
-        spread = torch.tensor(feature_spread(net.ground_feature, net.permeability_feature)).to(w)  # (3, F)
+        spread = torch.tensor(feature_spread(net.ground_feature, net.permeability_feature,
+                                             net.slope_feature)).to(w)  # (3, F)
         per_point = w @ spread.t()  # (C, 3): W_p + W_c (+ w_g on z)
         self.register_buffer("point_weight_t", per_point.t().contiguous())  # (3, C) per point
         self.register_buffer("pillar_weight_t", w[:, 3:].t().contiguous())  # (4..6, C) on `pillar_terms`
@@ -394,6 +395,7 @@ def predictor_metadata(predictor, source: str = "") -> dict[str, str]:
     from gsat import __version__
 
     g = predictor.grid
+    n_in = n_point_features(predictor.ground_radius, predictor.permeability, predictor.slope_radius)
     values = {
         "x_min": float(g.x_min), "y_min": float(g.y_min), "resolution": float(g.resolution),
         "nx": int(g.nx), "ny": int(g.ny),
@@ -403,11 +405,11 @@ def predictor_metadata(predictor, source: str = "") -> dict[str, str]:
         "max_points": int(predictor.max_points),
         "ground_radius": float(predictor.ground_radius),
         "permeability": bool(predictor.permeability),
+        "slope_radius": float(predictor.slope_radius),
         "empty_unknown": bool(predictor.empty_unknown),
         "gsat_version": __version__,
         "source": str(source),
-        "inputs": f"features (P,M,{n_point_features(predictor.ground_radius, predictor.permeability)}) float32; "
-                  "coords (P,2) int64 [ix,iy]; counts (P,) int64",
+        "inputs": f"features (P,M,{n_in}) float32; coords (P,2) int64 [ix,iy]; counts (P,) int64",
         "outputs": "tau (nx,ny); distance (nx,ny); latent (nx,ny,L); NaN on empty cells",
     }
     return {k: v if isinstance(v, str) else json.dumps(v) for k, v in values.items()}

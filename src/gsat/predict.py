@@ -73,7 +73,7 @@ class GSATPredictor:
 
     def __init__(self, net, center: torch.Tensor, radius: float, grid: Grid, z_range: tuple[float, float] = (-2, 2),
                  max_points: int = 32, device: str | torch.device = "cpu", empty_unknown: bool = True,
-                 ground_radius: float = 0.0, permeability: bool = False):
+                 ground_radius: float = 0.0, permeability: bool = False, slope_radius: float = 0.0):
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         self.net.nx, self.net.ny = grid.nx, grid.ny  # fully convolutional: any grid of the trained resolution
@@ -83,6 +83,7 @@ class GSATPredictor:
         self.empty_unknown = empty_unknown
         self.ground_radius = float(ground_radius)  # [m] > 0: the 8th point feature (`gsat.bev.local_ground`)
         self.permeability = bool(permeability)  # the ray permeability feature (`gsat.permeability`)
+        self.slope_radius = float(slope_radius)  # [m] > 0: the local slope feature (`gsat.bev.local_slope`)
 
     @classmethod
     def from_checkpoint(cls, path: Path, grid: Grid | None = None, device: str | torch.device = "cpu",
@@ -101,12 +102,13 @@ class GSATPredictor:
             raise ValueError(f"{path}: trained at {trained.resolution} m cells, asked for {grid.resolution} m")
         return cls(net, sphere.center, float(sphere.radius), grid, z_range or (cfg.grid.z_min, cfg.grid.z_max),
                    cfg.pillars.max_points, device, cfg.model.empty_cells_unknown, cfg.model.ground_radius,
-                   cfg.model.permeability)
+                   cfg.model.permeability, cfg.model.slope_radius)
 
     def pillar_points(self, points: np.ndarray) -> PillarPoints:
         """Compact pillars of a levelled scan on the predictor's grid (seed 0)."""
         return pillar_points(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0,
-                             ground_radius=self.ground_radius, permeability=self.permeability)
+                             ground_radius=self.ground_radius, permeability=self.permeability,
+                             slope_radius=self.slope_radius)
 
     def pillars(self, points: np.ndarray):
         """Padded pillars (eq. 4) of a levelled scan on the predictor's grid."""
@@ -124,7 +126,8 @@ class GSATPredictor:
 
     def pillar_settings(self) -> tuple:
         """What decides a scan's pillars (grid, z range, points per pillar, extra features); equal: same pillars."""
-        return (self.grid, tuple(self.z_range), self.max_points, self.ground_radius, self.permeability)
+        return (self.grid, tuple(self.z_range), self.max_points, self.ground_radius, self.permeability,
+                self.slope_radius)
 
     @torch.inference_mode()
     def predict_pillars(self, pp: PillarPoints) -> LocalMap:
@@ -375,12 +378,14 @@ class OnnxPredictor:
         self.max_points = int(meta["max_points"])
         self.ground_radius = float(meta.get("ground_radius", 0.0))
         self.permeability = bool(meta.get("permeability", False))
+        self.slope_radius = float(meta.get("slope_radius", 0.0))
         self.empty_unknown = bool(meta.get("empty_unknown", True))
 
     def pillar_points(self, points: np.ndarray) -> PillarPoints:
         """Compact pillars of a levelled scan on the model's grid (same seed as GSATPredictor)."""
         return pillar_points(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0,
-                             ground_radius=self.ground_radius, permeability=self.permeability)
+                             ground_radius=self.ground_radius, permeability=self.permeability,
+                             slope_radius=self.slope_radius)
 
     def pillars(self, points: np.ndarray):
         """Padded pillars (the model's input) of a levelled scan."""

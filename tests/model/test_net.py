@@ -45,6 +45,10 @@ def test_feature_layout_follows_the_config_and_rejects_a_width_it_cannot_read():
     perm = build_model(ModelConfig(permeability=True), 8, 8)
     assert perm.pillar_encoder.linear.in_features == 8 and not perm.ground_feature
     assert build_model(ModelConfig(ground_radius=0.6), 8, 8).ground_feature
+    slope = build_model(ModelConfig(permeability=True, slope_radius=0.45), 8, 8)
+    assert slope.pillar_encoder.linear.in_features == 9 and slope.slope_feature and not slope.ground_feature
+    every = build_model(ModelConfig(ground_radius=0.6, permeability=True, slope_radius=0.45), 8, 8)
+    assert every.pillar_encoder.linear.in_features == 10 and every.ground_feature and every.slope_feature
     with pytest.raises(ValueError, match="in_features 10"):
         GSATNet(8, 8, in_features=10)
 

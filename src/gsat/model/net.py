@@ -90,15 +90,18 @@ class GSATNet(nn.Module):
         backbone_convs: int = 3,
         backbone_dilation: int = 1,
         permeability: bool = False,
+        slope: bool = False,
     ):
         super().__init__()
-        # The feature layout (`gsat.bev.feature_spread`): eq. 4's 7, then z - ground, then the permeability.
+        # The feature layout (`gsat.bev.feature_spread`): eq. 4's 7, then z - ground, then the permeability,
+        # then the local slope.
         self.permeability_feature = bool(permeability)
-        ground = in_features - N_FEATURES - self.permeability_feature  # 1 with z - ground, else 0
+        self.slope_feature = bool(slope)
+        ground = in_features - N_FEATURES - self.permeability_feature - self.slope_feature  # 1 with z - ground
         self.ground_feature = ground == 1
         if ground not in (0, 1):
             raise ValueError(f"in_features {in_features}: 7 (eq. 4), + 1 with the ground height, + 1 with "
-                             f"the permeability (permeability={permeability})")
+                             f"the permeability (permeability={permeability}), + 1 with the slope (slope={slope})")
         if cell_skip not in CELL_SKIPS:
             raise ValueError(f"cell_skip must be one of {', '.join(CELL_SKIPS)}, got {cell_skip!r}")
         self.cell_skip = cell_skip
@@ -320,8 +323,9 @@ def build_model(cfg, nx: int, ny: int) -> GSATNet:
     return GSATNet(
         nx,
         ny,
-        in_features=n_point_features(cfg.ground_radius, cfg.permeability),
+        in_features=n_point_features(cfg.ground_radius, cfg.permeability, cfg.slope_radius),
         permeability=cfg.permeability,
+        slope=cfg.slope_radius > 0,
         pillar_channels=cfg.pillar_channels,
         backbone_channels=cfg.backbone_channels,
         feature_dim=cfg.feature_dim,
