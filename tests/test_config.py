@@ -106,6 +106,10 @@ def test_shipped_legged_config_changes_only_its_four_settings():
     assert Config().model.permeability is False
     with pytest.raises(ConfigError, match="model.ground_radius"):
         apply_overrides(Config(), ["model.ground_radius=-0.5"])
+    assert Config().model.slope_radius == 0.0  # no slope feature, as the paper
+    assert apply_overrides(Config(), ["model.slope_radius=0.45"]).model.slope_radius == 0.45
+    with pytest.raises(ConfigError, match="model.slope_radius"):
+        apply_overrides(Config(), ["model.slope_radius=-1"])
     with pytest.raises(ConfigError, match="augment.obstacle_height_min"):
         apply_overrides(Config(), ["augment.obstacles=4", "augment.obstacle_height_min=0.6"])  # above the max
     with pytest.raises(ConfigError, match="augment.obstacle_bush"):
