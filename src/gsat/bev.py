@@ -468,8 +468,9 @@ def local_slope(cells: np.ndarray, z_low: np.ndarray, grid: Grid, radius: float)
     lowest z z_low (P,) of the occupied cells in a square of half-width radius [m] around each pillar; |(b, c)|.
 
     cells (P,) are the pillars' linear indices ix * ny + iy. The nine window sums of the normal equations come
-    from separable correlations of the dense occupancy and z rasters, so the cost does not grow with P. A window
-    with fewer than SLOPE_MIN_CELLS occupied cells, or all of them on one line, gives 0.
+    from separable correlations of the dense occupancy and z rasters (five passes along x shared by nine along
+    y), so the cost does not grow with P. A window with fewer than SLOPE_MIN_CELLS occupied cells, or all of
+    them on one line, gives 0.
     """
     from scipy.ndimage import correlate1d  # local: keeps `import gsat.bev` light
 
@@ -482,20 +483,25 @@ def local_slope(cells: np.ndarray, z_low: np.ndarray, grid: Grid, radius: float)
     z[cells] = z_low
     occ, z = occ.reshape(grid.nx, grid.ny), z.reshape(grid.nx, grid.ny)
 
-    def window_sum(a: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
-        """sum over the window of a(neighbour) kx(du) ky(dv), at the pillars (P,)."""
-        out = correlate1d(correlate1d(a, kx, axis=0, mode="constant"), ky, axis=1, mode="constant")
-        return out.reshape(-1)[cells]
+    def along_x(a: np.ndarray, kx: np.ndarray) -> np.ndarray:
+        """a correlated with kx(du) along x (nx, ny): the first pass of the separable window sums."""
+        return correlate1d(a, kx, axis=0, mode="constant")
 
-    n, su, sv = window_sum(occ, one, one), window_sum(occ, u, one), window_sum(occ, one, u)
-    suu, svv, suv = window_sum(occ, u * u, one), window_sum(occ, one, u * u), window_sum(occ, u, u)
-    sz, suz, svz = window_sum(z, one, one), window_sum(z, u, one), window_sum(z, one, u)
+    def along_y(a: np.ndarray, ky: np.ndarray) -> np.ndarray:
+        """The second pass, with ky(dv) along y, at the pillars (P,)."""
+        return correlate1d(a, ky, axis=1, mode="constant").reshape(-1)[cells]
+
+    occ_1, occ_u, occ_uu = (along_x(occ, k) for k in (one, u, u * u))  # five x-passes shared by the nine sums
+    z_1, z_u = along_x(z, one), along_x(z, u)
+    n, su, sv = along_y(occ_1, one), along_y(occ_u, one), along_y(occ_1, u)
+    suu, svv, suv = along_y(occ_uu, one), along_y(occ_1, u * u), along_y(occ_u, u)
+    sz, suz, svz = along_y(z_1, one), along_y(z_u, one), along_y(z_1, u)
     # centred normal equations for (b, c): [[Cuu Cuv] [Cuv Cvv]] (b, c) = (Cuz, Cvz)
     nn = np.maximum(n, 1.0)
     cuu, cvv, cuv = suu - su * su / nn, svv - sv * sv / nn, suv - su * sv / nn
     cuz, cvz = suz - su * sz / nn, svz - sv * sz / nn
     det = cuu * cvv - cuv * cuv  # [m^4]
-    ok = (n >= SLOPE_MIN_CELLS) & (det > 1e-3 * grid.resolution**4 * np.maximum(n, 1.0) ** 2)
+    ok = (n >= SLOPE_MIN_CELLS) & (det > 1e-3 * grid.resolution**4 * nn**2)
     safe = np.where(ok, det, 1.0)
     b = (cuz * cvv - cvz * cuv) / safe
     c = (cvz * cuu - cuz * cuv) / safe

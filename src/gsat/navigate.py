@@ -712,7 +712,7 @@ def table_iii(summaries: dict[str, dict], paper: bool = True) -> str:
         def fmt(v, spec: str) -> str:
             return "-" if v is None else format(v, spec)
 
-        lo, hi = s.get("success_ci95") or wilson_interval(s["success"], s["trials"])
+        lo, hi = s["success_ci95"]
         row = (f"| {LABELS.get(name, name)} | {s['success']}/{s['trials']} | {lo:.2f}-{hi:.2f} | "
                f"{fmt(s['collisions_mean'], '.1f')} | "
                f"{fmt(s['path_length_m'], '.1f')} | {fmt(s['time_s'], '.1f')} |")

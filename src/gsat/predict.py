@@ -66,6 +66,13 @@ def encoder_inputs(pp: PillarPoints, device: torch.device) -> tuple:
     return points_t, offsets, counts, (torch.from_numpy(by_count).to(device), widths.tolist())
 
 
+def predictor_pillars(pred, points: np.ndarray) -> PillarPoints:
+    """Compact pillars (seed 0) of a levelled scan for a predictor's grid, z range, M and extra point features."""
+    return pillar_points(points, pred.grid, pred.z_range[0], pred.z_range[1], pred.max_points, seed=0,
+                         ground_radius=pred.ground_radius, permeability=pred.permeability,
+                         slope_radius=pred.slope_radius)
+
+
 class GSATPredictor:
     """GSAT inference on one levelled scan (torch backend): tau head, d / r, d <= r, elevation."""
 
@@ -106,9 +113,7 @@ class GSATPredictor:
 
     def pillar_points(self, points: np.ndarray) -> PillarPoints:
         """Compact pillars of a levelled scan on the predictor's grid (seed 0)."""
-        return pillar_points(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0,
-                             ground_radius=self.ground_radius, permeability=self.permeability,
-                             slope_radius=self.slope_radius)
+        return predictor_pillars(self, points)
 
     def pillars(self, points: np.ndarray):
         """Padded pillars (eq. 4) of a levelled scan on the predictor's grid."""
@@ -383,9 +388,7 @@ class OnnxPredictor:
 
     def pillar_points(self, points: np.ndarray) -> PillarPoints:
         """Compact pillars of a levelled scan on the model's grid (same seed as GSATPredictor)."""
-        return pillar_points(points, self.grid, self.z_range[0], self.z_range[1], self.max_points, seed=0,
-                             ground_radius=self.ground_radius, permeability=self.permeability,
-                             slope_radius=self.slope_radius)
+        return predictor_pillars(self, points)
 
     def pillars(self, points: np.ndarray):
         """Padded pillars (the model's input) of a levelled scan."""
