@@ -14,7 +14,8 @@
 # collisions than both baselines) is not met; the spread between seeds is large. Navigating with an ensemble of
 # three seeds (gsat navigate --checkpoint A/best.pt,B/best.pt,C/best.pt) narrows it: 5-7 of 10 on world 1,
 # 5-9 of 10 with 0.1-0.4 collisions on world 2 (docs/results.md, "Ensembles of training seeds").
-# Over 20 trials per world the triple of seeds 2-4 gets 14/20 with 0.65 (world 1) and 16/20 with 0.35 (world 2)
+# Over 20 trials per world the triple of seeds 2-4 gets 14/20 with 0.65 (world 1), 16/20 with 0.35 (world 2) and
+# 11/20 with 0.5 (world 3)
 # (docs/results.md, "Twenty trials per world").
 loss:
   split_scale: 1.45
