@@ -270,7 +270,7 @@ class PillarPoints:
                              f"got {out.dtype} {out.shape}")
         if n_pil == 0:
             return np.zeros((0, nf), np.float32) if out is None else out
-        table = np.zeros((n_pil, nf), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0 (z) (0)]
+        table = np.zeros((n_pil, nf), dtype=np.float32)  # per pillar, added to [xl yl z xl yl z 0 (z) (0) (0)]
         table[:, 3:] = self.pillar_terms()
         spread = feature_spread(self.ground is not None, self.permeability is not None, self.slope is not None)
         kpid = np.repeat(np.arange(n_pil), self.counts.astype(np.int64))  # (K,) pillar of each kept point

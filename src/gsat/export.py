@@ -162,14 +162,14 @@ class FusedGSATNet(nn.Module):
             self.register_buffer("latent_shift", (bn.bias - bn.running_mean * scale).detach().clone())
         # Compact encoder (`encode_pillar_points`): W f = (W_p + W_c) [x_l y_l z] + W_c (-mean) + w_s sigma_z for
         # f = [p, p - mean, sigma_z], and the per-pillar part is constant over the pillar's points.
-        # With the feature z - ground: + w_g z per point and w_g (-ground) per pillar; the permeability is a
-        # per-pillar constant (`gsat.bev.feature_spread`).
+        # With the feature z - ground: + w_g z per point and w_g (-ground) per pillar; the permeability and the
+        # slope are per-pillar constants (`gsat.bev.feature_spread`).
         w = self.point_linear.weight.detach()  # (C, F)
         spread = torch.tensor(feature_spread(net.ground_feature, net.permeability_feature,
                                              net.slope_feature)).to(w)  # (3, F)
         per_point = w @ spread.t()  # (C, 3): W_p + W_c (+ w_g on z)
         self.register_buffer("point_weight_t", per_point.t().contiguous())  # (3, C) per point
-        self.register_buffer("pillar_weight_t", w[:, 3:].t().contiguous())  # (4..6, C) on `pillar_terms`
+        self.register_buffer("pillar_weight_t", w[:, 3:].t().contiguous())  # (4..7, C) on `pillar_terms`
         # The two 1x1 convs as linear layers on the (h*w, C) rows of the channels_last stride-2 map.
         self.register_buffer("neck_weight", self.neck[0].weight.detach()[:, :, 0, 0].clone())  # (D, C)
         quarter = 0.25 * self.cell_linear.weight.detach()[:, :, 0, 0]  # (H, D): / 4 of the 4-tap mean folded in

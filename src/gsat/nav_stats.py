@@ -8,23 +8,19 @@ about 0.40-0.89, and 9/10 against 7/10 is no evidence either way.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 from scipy.stats import binomtest
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
+def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
     """Wilson score interval (lo, hi) of a success rate (default 95 %); (0, 1) without trials."""
     if trials <= 0:
         return 0.0, 1.0
     if not 0 <= successes <= trials:
         raise ValueError(f"wilson_interval: need 0 <= successes <= trials, got {successes} of {trials}")
-    p = successes / trials
-    z2 = z * z
-    centre = (p + z2 / (2 * trials)) / (1 + z2 / trials)
-    half = z * math.sqrt(p * (1 - p) / trials + z2 / (4 * trials * trials)) / (1 + z2 / trials)
-    return max(0.0, centre - half), min(1.0, centre + half)
+    ci = binomtest(successes, trials).proportion_ci(confidence, method="wilson")
+    return float(ci.low), float(ci.high)
 
 
 def exact_two_sided(k: int, n: int) -> float:
