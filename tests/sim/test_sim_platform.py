@@ -118,3 +118,30 @@ def test_steps_legged_climbs_higher_ones(height, legged_ok, wheeled_ok):
         gt = PlatformModel("x", cfg, f).gt_raster()
         assert (gt[edge] > 0).all() == ok, (cfg.max_step, height)
         assert gt[10, 40] == pytest.approx(PERFECT, abs=1e-6)  # flat ground away from the step
+
+
+def test_slide_near_the_limit_takes_the_tracking_down_in_every_heading():
+    import dataclasses
+
+    from gsat.sim.config import husky_defaults
+
+    off = husky_defaults()
+    assert off.slide_gain == 0.0  # off unless a platform sets it
+    cfg = dataclasses.replace(off, slide_onset_deg=22.0, slide_gain=1.0)  # the setting measured in docs/results.md
+    headings = np.radians([0.0, 45.0, 90.0, 135.0, 180.0])
+
+    def taus(c, deg):
+        m = PlatformModel("husky", c, _flat_factors(slope=np.tan(np.radians(deg))))
+        eta, slip = m.slope_terms(np.full(5, np.tan(np.radians(deg))), np.zeros(5), headings)
+        return tau_from_velocity(np.c_[np.ones(5), np.zeros(5)], np.c_[eta, slip])
+
+    below = np.radians(cfg.slide_onset_deg - 1.0)
+    np.testing.assert_allclose(taus(cfg, np.degrees(below)), taus(off, np.degrees(below)))  # no slide below the onset
+    assert taus(off, 26.0)[2] > 0.9  # without the slide the Husky tracks across a 26 deg slope
+    assert taus(cfg, 26.0).max() < 0.1  # with it no heading tracks there
+    m = PlatformModel("husky", cfg, _flat_factors(slope=np.tan(np.radians(26.0))))
+    _, slip = m.efficiency(0.0, 0.0, np.pi / 2)  # across the slope, ground rising to the right (+x)
+    share = ((26.0 - cfg.slide_onset_deg) / (cfg.max_slope_deg - cfg.slide_onset_deg)) ** 2
+    assert slip == pytest.approx(cfg.side_slip * np.sin(np.radians(26.0)) + cfg.slide_gain * share, abs=0.02)
+    with pytest.raises(ValueError, match="slide_onset_deg 27.0 must lie in"):
+        PlatformModel("husky", dataclasses.replace(cfg, slide_onset_deg=27.0), _flat_factors())

@@ -85,6 +85,10 @@ def test_overrides_are_typed_and_checked():
         sim_config("moon")
     with pytest.raises(ConfigError, match=r"drive.bush_goal_share: must lie in \[0, 1\]"):
         sim_config("hill", ["drive.bush_goal_share=1.5"])
+    with pytest.raises(ConfigError, match=r"legged.slide_onset_deg: 40.0 must lie in \[0, max_slope_deg"):
+        sim_config("hill", ["platform.slide_gain=1.0", "platform.slide_onset_deg=40"], "legged")
+    sliding = sim_config("hill", ["platform.slide_gain=1.0", "platform.slide_onset_deg=20"], "legged")
+    assert sliding.legged.slide_gain == 1.0 and sliding.wheeled.slide_gain == 0.0
 
 
 def test_world_npz_is_reproducible(worlds, tmp_path):

@@ -116,6 +116,8 @@ class PlatformConfig:
     max_slope_deg: float = 25.0  # [deg] cells steeper than this (any direction) cannot be entered
     downhill_factor: float = 0.5  # downhill slopes count this much
     side_slip: float = 0.8  # lateral slip [m/s per m/s] per unit sine of the cross slope
+    slide_onset_deg: float = 90.0  # [deg] slope (any direction) above which the platform slides down the fall line
+    slide_gain: float = 0.0  # [m/s per m/s] sliding speed at max_slope_deg (grows quadratically from the onset)
     roughness_scale: float = 0.03  # [m] rho0 in eta_rough = 1 / (1 + (rho / rho0)^2)
     max_step: float = 0.1  # [m] larger steps cannot be entered
     step_loss: float = 0.8  # eta_step = 1 - step_loss * (h / max_step)^2
@@ -430,6 +432,13 @@ def validate(cfg: SimConfig) -> None:
                  "slope_share"):
         if not 0.0 <= getattr(d, name) <= 1.0:
             raise ConfigError(f"drive.{name}: must lie in [0, 1], got {getattr(d, name)}")
+    for name in ("wheeled", "legged"):
+        pc = getattr(cfg, name)
+        if pc.slide_gain < 0.0:
+            raise ConfigError(f"{name}.slide_gain: must be >= 0, got {pc.slide_gain}")
+        if pc.slide_gain > 0.0 and not 0.0 <= pc.slide_onset_deg < pc.max_slope_deg:
+            raise ConfigError(f"{name}.slide_onset_deg: {pc.slide_onset_deg} must lie in [0, max_slope_deg = "
+                              f"{pc.max_slope_deg}) when slide_gain > 0")
     if cfg.lidar.porous_rounds < 1:
         raise ConfigError("lidar.porous_rounds: must be at least 1")
     if not 0 < cfg.lidar.range_min < cfg.lidar.range_max:

@@ -6,6 +6,12 @@ One model serves the recording and the ground truth. At a ground point with robo
     s_c = grad(h) . (-sin psi, cos psi)         cross slope (tan), ground rising to the left > 0
     th_a = atan(s_a); th_e = th_a if th_a > 0 else downhill_factor * |th_a|
     eta_slope = 1 - clip((th_e - slope_free) / (slope_stop - slope_free), 0, 1)
+    slide     = slide_gain * clip((th - slide_onset) / (max_slope - slide_onset), 0, 1)^2
+                th = atan(|grad h|): near the limit the wheels lose grip and the platform slides down the
+                fall line; its share along the heading, |s_a| / |grad h|, is lost from eta_slope (uphill as
+                lost speed, downhill as overspeed: the same tracking error) and its share across it,
+                -s_c / |grad h|, adds to the lateral slip. Off by default (slide_gain 0); measured on the Husky in
+                docs/results.md ("A Husky that slides near its slope limit").
     eta_rough = 1 / (1 + (rho / roughness_scale)^2)   rho: rms residual to the contact patch's plane [m]
     eta_step  = max(0, 1 - step_loss * (h_step / max_step)^2)   h_step: largest jump in the patch [m]
     eta_veg   = exp(-c * h_veg)        c = grass_drag (grass) or bush_drag (bushes) [1/m], h_veg [m]
@@ -119,6 +125,9 @@ class PlatformModel:
     """The tracking model of one platform on one world's terrain factors."""
 
     def __init__(self, name: str, cfg: PlatformConfig, factors: TerrainFactors):
+        if cfg.slide_gain > 0.0 and not 0.0 <= cfg.slide_onset_deg < cfg.max_slope_deg:
+            raise ValueError(f"platform {name}: slide_onset_deg {cfg.slide_onset_deg} must lie in [0, max_slope_deg = "
+                             f"{cfg.max_slope_deg}) when slide_gain > 0")
         self.name = name
         self.cfg = cfg
         self.f = factors
@@ -151,7 +160,16 @@ class PlatformModel:
         th_e = np.where(th_a > 0, th_a, -c.downhill_factor * th_a)
         free, stop = np.radians(c.slope_free_deg), np.radians(c.slope_stop_deg)
         eta = 1.0 - np.clip((th_e - free) / (stop - free), 0.0, 1.0)
-        return eta, -c.side_slip * np.sin(th_c)
+        slip = -c.side_slip * np.sin(th_c)
+        if c.slide_gain > 0.0:
+            grad = np.hypot(gx, gy)
+            onset, limit = np.radians(c.slide_onset_deg), np.radians(c.max_slope_deg)
+            share = np.clip((np.arctan(grad) - onset) / (limit - onset), 0.0, 1.0)  # validate(): onset < limit
+            slide = c.slide_gain * share**2  # [m/s per m/s] down the fall line
+            safe = np.maximum(grad, 1e-9)
+            eta = np.maximum(0.0, eta - slide * np.abs(gx * cos + gy * sin) / safe)
+            slip = slip - slide * (-gx * sin + gy * cos) / safe
+        return eta, slip
 
     def point_efficiency(self, xy: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """eta (N,) and lateral slip per unit command (N,) at ground points (N, 2) with headings (N,)."""
