@@ -70,3 +70,28 @@ def test_world_grid_covers_trajectory():
     poses = np.stack([_pose(x, -x, 0, 0) for x in np.linspace(-20, 30, 11)])
     world = world_grid_for(poses, local)
     assert world.x_min <= -20 - 5.6 and world.x_max >= 30 + 5.6 and world.y_min <= -30 - 5.6
+
+
+def _plane_scan(deg: float, n: int = 40000, seed: int = 0) -> np.ndarray:
+    """Points (n, 3) on a plane rising along x at deg [deg], 0.7 m below the sensor at the origin."""
+    xy = np.random.default_rng(seed).uniform(-4.0, 4.0, (n, 2))
+    return np.c_[xy, np.tan(np.radians(deg)) * xy[:, 0] - 0.7]
+
+
+def test_steep_cells_find_planes_beyond_the_limit_only_in_the_range_band():
+    from gsat.mapping import steep_cells
+
+    grid = Grid.centered(8.1, 8.1, 0.15)
+    cx, cy = grid.cell_centers()
+    r = np.hypot(cx[:, None], cy[None, :])  # (nx, ny) [m]
+    band = (r >= 2.0) & (r <= 3.5)
+    for deg in (0.0, 20.0, 27.0):
+        assert not steep_cells(_plane_scan(deg), grid, 29.0, 0.45, 2.0).any(), deg
+    steep = steep_cells(_plane_scan(32.0), grid, 29.0, 0.45, 2.0, 3.5)
+    assert steep[band].mean() > 0.99 and not steep[~band].any()
+    steep = steep_cells(_plane_scan(32.0), grid, 29.0)  # no band: everywhere the window holds enough cells
+    assert steep[r < 2.0].mean() > 0.99
+    assert not steep_cells(np.zeros((0, 3)), grid, 29.0).any()
+    empty = _plane_scan(32.0)
+    empty[:, 2] = np.nan  # no finite heights: no slope
+    assert not steep_cells(empty, grid, 29.0).any()

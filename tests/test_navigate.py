@@ -302,6 +302,9 @@ def test_short_dem_trav_mission_runs_and_is_deterministic():
     assert d["per_trial"][0]["path_length_m"] > 1.0
     with pytest.raises(ValueError, match="baseline elevation 'mesh'"):
         navigate("dem-trav", **kwargs, baseline_elevation="mesh")
+    e = navigate("dem-trav", **kwargs, slope_gate=1.0)  # every cell steeper than 1 deg an obstacle: the map changes
+    assert e["slope_gate_deg"] == 1.0 and b["slope_gate_deg"] == 0.0
+    assert e["per_trial"][0]["path_length_m"] < b["per_trial"][0]["path_length_m"]  # hemmed in by "steep" cells
 
 
 def test_each_mission_starts_with_a_fresh_fused_elevation_map(world60):

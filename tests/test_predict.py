@@ -7,6 +7,7 @@ import pytest
 
 from gsat.baselines.dem_trav import dem_trav_preset
 from gsat.bev import Grid
+from gsat.mapping import LocalMap
 from gsat.predict import DemTravPredictor, FusedElevationPredictor
 
 LOCAL = Grid.centered(8.0, 8.0, 0.15)  # the benchmark's local map: 53 x 53 cells
@@ -152,3 +153,40 @@ def test_ensemble_predictor_rejects_mixed_grids_and_one_member():
     assert [p.name for p in checkpoint_paths("runs/a/best.pt, runs/b/best.pt,")] == ["best.pt", "best.pt"]
     with pytest.raises(ValueError, match="no checkpoint"):
         checkpoint_paths(" , ")
+
+
+def test_slope_gate_blocks_only_observed_steep_cells_and_passes_reset_on():
+    from gsat.predict import SlopeGatedPredictor
+
+    class Flat:  # a method that calls every observed cell free and counts its resets
+        name, grid, resets = "flat", LOCAL, 0
+
+        def predict(self, points):
+            from gsat.mapping import elevation_layer
+
+            elev, observed = elevation_layer(points, self.grid)
+            t = np.where(observed, 1.0, np.nan).astype(np.float32)
+            return LocalMap(self.grid, t, 1 - t, t.copy(), elev, observed)
+
+        def reset(self):
+            self.resets += 1
+
+    xs = np.arange(-3.975, 3.975, 0.05)
+    gx, gy = np.meshgrid(xs, xs, indexing="ij")
+    z = np.where(gx > 2.5, np.tan(np.radians(35.0)) * (gx - 2.5), 0.0) - 0.75  # a 35 deg bank from x = 2.5 m
+    scan = np.stack([gx.ravel(), gy.ravel(), z.ravel()], axis=1)
+    inner = Flat()
+    gated = SlopeGatedPredictor(inner, 29.0)
+    assert gated.name == "flat" and gated.grid is LOCAL
+    lm = gated.predict_at(scan, pose_at(0.0))
+    cx, _ = LOCAL.cell_centers()
+    blocked = lm.traversability == 0.0  # (nx, ny)
+    assert blocked[cx > 3.0].mean() > 0.5  # on the bank within the range band
+    assert not blocked[cx < 2.0].any()  # flat ground and the foot of the bank stay free
+    assert gated.gated == int(blocked.sum()) and np.array_equal(lm.observed, inner.predict(scan).observed)
+    gated.reset()
+    assert inner.resets == 1
+    with pytest.raises(ValueError, match="limit 95.0 deg"):
+        SlopeGatedPredictor(inner, 95.0)
+    with pytest.raises(ValueError, match="r_min 3.0 < r_max 2.0"):
+        SlopeGatedPredictor(inner, 29.0, r_min=3.0, r_max=2.0)

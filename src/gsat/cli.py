@@ -384,7 +384,7 @@ def cmd_navigate(args) -> int:
                           params=params,
                           audit=args.audit, trial_params=TrialParams(route=args.route), correct=args.correct,
                           correct_classes=args.correct_classes, baseline_elevation=args.baseline_elevation,
-                          trial_cache=args.trial_cache, jobs=args.jobs)
+                          trial_cache=args.trial_cache, jobs=args.jobs, slope_gate=args.slope_gate)
     except ValueError as exc:  # the benchmark's own argument checks (world seed, missing checkpoints)
         raise CommandError(str(exc)) from exc
     print(result.get("table") or json.dumps({k: v for k, v in result.items() if not isinstance(v, list)},
@@ -657,6 +657,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline-elevation", choices=["scan", "fused"], default="scan",
                    help="what DEM-Trav and LeSTA run on: each scan's own elevation grid (default), or an elevation "
                         "map fused over the mission's scans, as their ROS pipelines run on elevation_mapping")
+    p.add_argument("--slope-gate", type=float, default=0.0, metavar="DEG",
+                   help="beyond the paper: every method but truth and blind also calls obstacles the cells whose "
+                        "local ground slope in the scan exceeds DEG (a plane through the cells' lowest points within "
+                        "0.45 m; only 2 m and more from the sensor, where the scan sees the ground); 0: off")
     p.add_argument("--trial-cache", metavar="DIR",
                    help="reuse the trials an earlier run drew for the same world, seeds and parameters from DIR "
                         "(drawing them runs a truth mission per candidate, minutes); default: MODELS/trials with "

@@ -48,6 +48,34 @@ def elevation_layer(points: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndar
     return elevation, np.isfinite(elevation)
 
 
+def steep_cells(points: np.ndarray, grid: Grid, limit_deg: float, radius: float = 0.45, r_min: float = 0.0,
+                r_max: float = np.inf) -> np.ndarray:
+    """Cells (nx, ny) bool whose local ground slope exceeds limit_deg [deg], at r_min..r_max [m] from the sensor.
+
+    The slope is `gsat.bev.local_slope`: a least-squares plane through the lowest z of the occupied cells within
+    half-width radius [m] of each cell, of a levelled scan (N, >=3) in the sensor frame (z up, the sensor at the
+    grid's origin). Range is that of the cell centre; near the sensor a spinning LiDAR sees little ground and
+    the plane is biased, so r_min keeps the test where the estimate holds (docs/results.md).
+    """
+    from gsat.bev import local_slope
+
+    pts = np.asarray(points)
+    ix, iy, inside = grid.cell_index(pts)
+    inside &= np.isfinite(pts[:, 2])
+    low = np.full(grid.nx * grid.ny, np.inf, dtype=np.float32)  # lowest z per cell [m]
+    np.minimum.at(low, ix[inside] * grid.ny + iy[inside], pts[inside, 2].astype(np.float32))
+    cells = np.flatnonzero(np.isfinite(low))  # (P,) occupied cells
+    out = np.zeros(grid.nx * grid.ny, dtype=bool)
+    if len(cells) == 0:
+        return out.reshape(grid.shape)
+    tan = local_slope(cells, low[cells], grid, radius)  # (P,)
+    cx = grid.x_min + (cells // grid.ny + 0.5) * grid.resolution  # (P,) cell centres [m]
+    cy = grid.y_min + (cells % grid.ny + 0.5) * grid.resolution
+    rng = np.hypot(cx, cy)
+    out[cells] = (tan > np.tan(np.radians(limit_deg))) & (rng >= r_min) & (rng <= r_max)
+    return out.reshape(grid.shape)
+
+
 def costmap_from_traversability(trav: np.ndarray) -> np.ndarray:
     """Occupancy costs (nx, ny) int8: round(100 * (1 - traversability)), -1 where unknown."""
     cost = np.full(trav.shape, -1, dtype=np.int8)

@@ -754,6 +754,7 @@ class RunSpec:
     correct: str | None
     correct_codes: tuple[int, ...] | None
     caster_threads: int | None = None  # None: `cast_threads()`
+    slope_gate: float = 0.0  # [deg] > 0: the methods' cells steeper than this are obstacles (`SlopeGatedPredictor`)
 
 
 def build_methods(spec: RunSpec) -> dict:
@@ -785,6 +786,11 @@ class NavSetup:
             from gsat.predict import FusedElevationPredictor
 
             methods = {n: FusedElevationPredictor(m, model.f.grid) if n in BASELINES else m for n, m in methods.items()}
+        if spec.slope_gate > 0:  # not the oracles: the truth is exact, blind sees nothing
+            from gsat.predict import SlopeGatedPredictor
+
+            methods = {n: m if n in ("truth", "blind") else SlopeGatedPredictor(m, spec.slope_gate)
+                       for n, m in methods.items()}
         classes = None
         if spec.audit or spec.correct:
             from gsat.compare import terrain_classes
@@ -909,6 +915,7 @@ def navigate(
     baseline_elevation: str = "scan",
     trial_cache: str | Path | None = None,
     jobs: int = 1,
+    slope_gate: float = 0.0,
 ) -> dict:
     """Run the navigation benchmark for one method or 'all' (Table III); returns (and writes) the results.
 
@@ -923,6 +930,8 @@ def navigate(
     `trial_cache`: folder of drawn trial lists (`cached_trials`; default `models`/trials with `models`, none
     without; "" for none). `jobs`: worker processes for the truth-checked trial draw and the missions (0: one
     per usable core); every trial and mission comes out as with 1, since each depends only on its own seeds.
+    `slope_gate` [deg] > 0: every method but the oracles also calls the cells whose scan slope exceeds it
+    obstacles (`gsat.predict.SlopeGatedPredictor`, 2 m and more from the sensor); the trials do not depend on it.
     """
     t_start = time.perf_counter()
     if baseline_elevation not in BASELINE_ELEVATIONS:
@@ -950,7 +959,7 @@ def navigate(
     spec = RunSpec(tuple(names), int(world_seed), tuple(overrides or ()), params, tp, int(seed),
                    None if checkpoint is None else str(checkpoint),
                    None if lesta_checkpoint is None else str(lesta_checkpoint), device, baseline_elevation, bool(audit),
-                   correct, codes)
+                   correct, codes, slope_gate=float(slope_gate))
     methods = build_methods(spec)  # checkpoints are read before the world is built
     if trial_cache is None and models is not None:
         trial_cache = Path(models) / "trials"
@@ -1001,6 +1010,7 @@ def navigate(
         "correct": correct,
         "correct_classes": correct_classes if correct else None,
         "baseline_elevation": baseline_elevation,
+        "slope_gate_deg": float(slope_gate),
         "trial_cache": str(trial_cache) if trial_cache else None,
         "trials_from_cache": bool(from_cache),
     }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -354,6 +355,47 @@ class FusedElevationPredictor:
         inside = points[crop_points(points, self.grid, *self.z_range)]
         self.fused.add_scan(inside, level)
         return self.inner.predict_elevation(self.fused.local_elevation(self.grid, level), inside)
+
+
+class SlopeGatedPredictor:
+    """A mapping method whose local maps call the cells steeper than a limit obstacles (traversability 0).
+
+    A geometric safety layer beyond the paper, as elevation-map pipelines put a slope filter beside a learnt
+    layer: `gsat.mapping.steep_cells` on each scan, at r_min..r_max [m] from the sensor. The other cells and
+    layers are the inner method's. `reset()` is passed on (a new mission).
+    """
+
+    def __init__(self, inner, limit_deg: float, radius: float = 0.45, r_min: float = 2.0, r_max: float = np.inf):
+        if not 0.0 < limit_deg < 90.0:
+            raise ValueError(f"slope gate: limit {limit_deg} deg must lie in (0, 90)")
+        if radius <= 0.0 or r_min < 0.0 or r_max <= r_min:
+            raise ValueError(f"slope gate: radius {radius} m must be > 0 and 0 <= r_min {r_min} < r_max {r_max} m")
+        self.inner, self.grid, self.name = inner, inner.grid, inner.name
+        self.limit_deg, self.radius = float(limit_deg), float(radius)  # [deg], [m]
+        self.r_min, self.r_max = float(r_min), float(r_max)  # [m]
+        self.gated = 0  # cells set to 0 over every map made
+
+    def reset(self) -> None:
+        """A new mission: the inner method forgets what it fused."""
+        if hasattr(self.inner, "reset"):
+            self.inner.reset()
+
+    def _gate(self, lm: LocalMap, points: np.ndarray) -> LocalMap:
+        from gsat.mapping import steep_cells
+
+        steep = steep_cells(points, lm.grid, self.limit_deg, self.radius, self.r_min, self.r_max)
+        steep &= np.isfinite(lm.traversability)
+        self.gated += int(steep.sum())
+        return dataclasses.replace(lm, traversability=np.where(steep, np.float32(0.0), lm.traversability))
+
+    def predict(self, points: np.ndarray) -> LocalMap:
+        """Local map of a levelled scan (N, >=3), the steep cells obstacles."""
+        return self._gate(self.inner.predict(points), points)
+
+    def predict_at(self, points: np.ndarray, pose: np.ndarray) -> LocalMap:
+        """Local map of a levelled scan at pose (4, 4) world <- sensor (the inner method's `predict_at` if any)."""
+        inner = self.inner.predict_at(points, pose) if hasattr(self.inner, "predict_at") else self.inner.predict(points)
+        return self._gate(inner, points)
 
 
 class OnnxPredictor:
