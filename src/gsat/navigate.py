@@ -36,7 +36,7 @@ Protocol
   against the truth, recovery, failure when recovery fails (see gsat.sim.nav).
 - Report per method: success N/trials, average collisions (over all trials), path length [m] and time [s]
   (means over the successful trials; `_all` variants over every trial), failure reasons, what the
-  collisions touched (object class, 'slope or step' or 'world edge'); with `audit`
+  collisions touched (object class, 'step', 'slope', 'tall vegetation' or 'world edge'); with `audit`
   (`gsat navigate --audit`) also how each method's local maps err against the truth during its missions,
   per terrain class and range band (`MapAudit`): free cells called obstacles, blocked cells called free;
   with `correct` (`gsat navigate --correct false|missed`) each method runs with one of the two errors taken

@@ -103,10 +103,10 @@ def test_slopes_collide_where_the_body_rests_on_them_or_per_cell():
     assert not in_collision(model, 0.75, 0.0, 0.0, scale, "body")
     assert not in_collision(model, 2.0, 0.0, 0.0, scale, "body")  # on the slope within the limit
     assert in_collision(model, 3.6, 0.0, 0.0, scale, "body") and in_collision(model, 3.6, 0.0, 0.0, scale, "cell")
-    assert contact_object(model, np.ones(model.blocked.shape, np.uint8), 3.6, 0.0, 0.0, scale) == "slope or step"
+    assert contact_object(model, np.ones(model.blocked.shape, np.uint8), 3.6, 0.0, 0.0, scale) == "slope"
     # low bushes on the steep flank (bush class, vegetation that does not stop the platform): still a slope
     assert not model.tall_vegetation.any()
-    assert contact_object(model, np.full(model.blocked.shape, 19, np.uint8), 3.6, 0.0, 0.0, scale) == "slope or step"
+    assert contact_object(model, np.full(model.blocked.shape, 19, np.uint8), 3.6, 0.0, 0.0, scale) == "slope"
     with pytest.raises(ValueError, match="slope_contact"):
         in_collision(model, 0.0, 0.0, 0.0, scale, "wheel")
     with pytest.raises(ValueError, match="nav.slope_contact"):
@@ -118,7 +118,7 @@ def test_collisions_are_named_by_what_they_touch():
     block(model, 0.95, 1.65, -0.35, 0.35)  # columns of cells centred at x = 1.1, 1.3 and 1.5 m
     scale = 0.8  # contact patch: 0.79 m x 0.54 m
     classes = np.ones(model.blocked.shape, np.uint8)  # dirt
-    assert contact_object(model, classes, 0.65, 0.0, 0.0, scale) == "slope or step"  # blocked ground
+    assert contact_object(model, classes, 0.65, 0.0, 0.0, scale) == "obstacle"  # hand-made blocked ground
     X, _ = cell_centres(model.f.grid)
     classes[np.abs(X - 1.1) < 0.05] = 34  # the first column is a rock, the two behind it a bush
     bush = (np.abs(X - 1.3) < 0.05) | (np.abs(X - 1.5) < 0.05)
@@ -130,6 +130,13 @@ def test_collisions_are_named_by_what_they_touch():
     assert contact_object(model, classes, 11.8, 5.0, 0.0, scale) == "world edge"
     assert contact_object(model, None, 0.65, 0.0, 0.0, scale) == "obstacle"
     assert contact_object(model, classes, -2.0, 0.0, 0.0, scale) == "none"
+    f = flat_world()[1].f
+    f.step[np.abs(X - 1.1) < 0.05] = husky_defaults().max_step + 0.01  # a terrain step just beyond the platform
+    stepped = PlatformModel("husky", husky_defaults(), f)
+    assert contact_object(stepped, np.ones(stepped.blocked.shape, np.uint8), 0.7, 0.0, 0.0, scale) == "step"
+    stepped.tall_vegetation[:] = stepped.obstructed[:] = stepped.blocked[:] = np.abs(X - 1.1) < 0.05
+    f.step[...] = 0.0  # the same cells stopped by tall grass instead
+    assert contact_object(stepped, np.ones(stepped.blocked.shape, np.uint8), 0.7, 0.0, 0.0, scale) == "tall vegetation"
 
 
 def test_waypoints_count_when_reached_or_passed():

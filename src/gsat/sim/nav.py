@@ -227,13 +227,15 @@ OBSTACLE_CLASSES = (TREE, POLE, VEHICLE, BUILDING, LOG, PERSON, FENCE, BUSH, BAR
 
 def contact_object(model: PlatformModel, classes: np.ndarray | None, x: float, y: float, yaw: float,
                    scale: float, slope_contact: str = "body") -> str:
-    """What a touching footprint hits: the commonest object class name, else 'slope or step' or 'world edge'.
+    """What a touching footprint hits: the commonest object class name, else 'step', 'slope', 'tall vegetation'
+    or 'world edge'.
 
     classes: the world's (nx, ny) RELLIS-3D class raster, or None (a hand-made world: 'obstacle'). An object
     class names a touching point only where the point is obstructed (`PlatformModel.obstructed`), not merely
     steep: grass or low bushes on a slope beyond the platform are a slope. A bush cell counts where its
     vegetation stops the platform (`PlatformModel.tall_vegetation`) and is called a high bush; a low bush on a
-    terrain step is a step.
+    terrain step is a step. Without an object: 'step' where a touching point's terrain step exceeds the
+    platform's max_step, else 'tall vegetation' (of a non-bush class), else 'slope' where one is too steep.
     """
     from gsat.data.ontology import class_name
 
@@ -249,7 +251,11 @@ def contact_object(model: PlatformModel, classes: np.ndarray | None, x: float, y
     cls = classes[ix, iy]
     solid = np.isin(cls, OBSTACLE_CLASSES) & model.obstructed[ix, iy] & ((cls != BUSH) | model.tall_vegetation[ix, iy])
     if not solid.any():
-        return "slope or step"
+        if (model.f.step[ix, iy] > model.cfg.max_step).any():
+            return "step"
+        if model.tall_vegetation[ix, iy].any():
+            return "tall vegetation"
+        return "slope" if model.steep[ix, iy].any() else "obstacle"  # 'obstacle': a hand-made truth
     values, counts = np.unique(cls[solid], return_counts=True)
     top = int(values[np.argmax(counts)])
     return "high bush" if top == BUSH else class_name(top)
