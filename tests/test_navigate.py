@@ -358,6 +358,8 @@ def test_cli_reports_bad_navigation_arguments_without_a_traceback(tmp_path, caps
     assert "bad.pt: not a readable gsat checkpoint" in err and "weights_only" not in err
     assert main(["navigate", "--method", "blind", "--correct", "false", "--correct-classes", "bush"]) == 2
     assert "terrain class 'bush'" in capsys.readouterr().err
+    assert main(["navigate", "--method", "blind", "--slope-gate", "95"]) == 2
+    assert "slope gate 95.0 deg" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:  # argparse: the two protocols only
         main(["navigate", "--method", "blind", "--route", "global"])
     assert exc.value.code == 2 and "straight" in capsys.readouterr().err

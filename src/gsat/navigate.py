@@ -938,6 +938,8 @@ def navigate(
         raise ValueError(f"baseline elevation {baseline_elevation!r}: expected one of {', '.join(BASELINE_ELEVATIONS)}")
     if trials < 1:
         raise ValueError(f"trials must be at least 1, got {trials}")
+    if not 0.0 <= slope_gate < 90.0:
+        raise ValueError(f"slope gate {slope_gate} deg: expected 0 (off) or a slope in (0, 90) deg")
     if correct is not None and correct not in CORRECTIONS:
         raise ValueError(f"correct {correct!r}: expected one of {', '.join(CORRECTIONS)}")
     codes = correction_classes(correct_classes)
