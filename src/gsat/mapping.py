@@ -57,21 +57,20 @@ def steep_cells(points: np.ndarray, grid: Grid, limit_deg: float, radius: float 
     grid's origin). Range is that of the cell centre; near the sensor a spinning LiDAR sees little ground and
     the plane is biased, so r_min keeps the test where the estimate holds (docs/results.md).
     """
+    from gsat.baselines.elevation import cell_maxima
     from gsat.bev import local_slope
 
     pts = np.asarray(points)
     ix, iy, inside = grid.cell_index(pts)
     inside &= np.isfinite(pts[:, 2])
-    low = np.full(grid.nx * grid.ny, np.inf, dtype=np.float32)  # lowest z per cell [m]
-    np.minimum.at(low, ix[inside] * grid.ny + iy[inside], pts[inside, 2].astype(np.float32))
+    low = -cell_maxima(ix[inside] * grid.ny + iy[inside], -pts[inside, 2], grid.nx * grid.ny)  # lowest z [m], NaN empty
     cells = np.flatnonzero(np.isfinite(low))  # (P,) occupied cells
     out = np.zeros(grid.nx * grid.ny, dtype=bool)
     if len(cells) == 0:
         return out.reshape(grid.shape)
     tan = local_slope(cells, low[cells], grid, radius)  # (P,)
-    cx = grid.x_min + (cells // grid.ny + 0.5) * grid.resolution  # (P,) cell centres [m]
-    cy = grid.y_min + (cells % grid.ny + 0.5) * grid.resolution
-    rng = np.hypot(cx, cy)
+    cx, cy = grid.cell_centers()
+    rng = np.hypot(cx[cells // grid.ny], cy[cells % grid.ny])  # (P,) range of the cell centres [m]
     out[cells] = (tan > np.tan(np.radians(limit_deg))) & (rng >= r_min) & (rng <= r_max)
     return out.reshape(grid.shape)
 
