@@ -184,7 +184,7 @@ def test_cached_trials_are_drawn_once_then_read_and_a_damaged_cache_is_redrawn(w
 def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world60):
     from gsat.bev import Grid
     from gsat.compare import terrain_classes
-    from gsat.navigate import MapAudit, audit_table
+    from gsat.navigate import MapAudit, audit_table, proximity_table
     from gsat.sim.nav import BlindPredictor, TruthPredictor
 
     world, model = world60
@@ -217,6 +217,25 @@ def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world
             assert r["false_obstacle"] in (0.0, None) and r["missed"] in (1.0, None)
     text = audit_table({"truth": ta, "free": tb})
     assert "| low bush | 0-2.5m |" in text and "1.00" in text
+
+    # By distance to the nearest obstructed cell: every free cell once per scan, none called an obstacle by the
+    # truth or the all-free map; a map of obstacles only calls every one of them an obstacle.
+    class AllBlocked(BlindPredictor):
+        def predict(self, pts):
+            lm = super().predict(pts)
+            return dataclasses.replace(lm, traversability=np.where(np.isfinite(lm.traversability), 0.0, np.nan))
+
+    c = MapAudit(AllBlocked(grid), model, grid, classes)
+    for _ in range(2):
+        c.predict_at(points, pose)
+    pa, pb, pc = a.proximity_table(), b.proximity_table(), c.proximity_table()
+    assert list(pa) == ["0-0.3m", "0.3-0.6m", "0.6-0.9m", "0.9-1.2m", "1.2-1.8m", ">1.8m"]
+    assert sum(r["free"] for r in pa.values()) == free and pa == pb
+    assert pa["0-0.3m"]["free"] > 0 and pa[">1.8m"]["free"] > 0  # obstacles in view, and open ground
+    assert all(r["false_obstacle"] in (0.0, None) for r in pa.values())
+    assert all(r["false_obstacle"] in (1.0, None) for r in pc.values()) and pc.keys() == pa.keys()
+    near = proximity_table({"truth": pa, "all blocked": pc})
+    assert "| 0-0.3m | 0.00 (" in near and "| 1.00 (" in near
 
     # The anomaly layer's medians per class: the truth's is 1 - traversability (free 0, blocked 1).
     for rows in ta.values():
@@ -293,6 +312,10 @@ def test_short_dem_trav_mission_runs_and_is_deterministic():
     assert c["correct"] == "missed" and c["per_trial"][0]["collisions"] == 0
     assert c["dem-trav_corrected_cells"] >= 0 and "dem-trav_corrected_cells" not in b
     assert "dem-trav_map_audit" in a and "| slope | 0-2.5m |" in a["audit_table"] and "audit_table" not in b
+    near = a["dem-trav_false_obstacles_by_obstacle_distance"]
+    assert sum(r["free"] for r in near.values()) == sum(r["free"] for rows in a["dem-trav_map_audit"].values()
+                                                        for r in rows.values())
+    assert "| >1.8m |" in a["proximity_table"] and "proximity_table" not in b
     assert a["per_trial"][0]["steps"] == 60 or a["dem-trav_success"] == 1
     for key in ("steps", "path_length_m", "collisions", "reason"):
         assert a["per_trial"][0][key] == b["per_trial"][0][key]

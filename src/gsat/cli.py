@@ -402,6 +402,9 @@ def cmd_navigate(args) -> int:
         print("\nLocal maps against the truth (single scans; false obstacles / missed obstacles; median anomaly, "
               "GSAT's d / r, of the free / blocked cells):\n"
               + result["audit_table"])
+    if "proximity_table" in result:
+        print("\nFree cells called obstacles by their distance to the nearest obstructed cell (tall vegetation, "
+              "steps, objects; single scans, cells counted):\n" + result["proximity_table"])
     return 0
 
 

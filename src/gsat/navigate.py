@@ -492,6 +492,8 @@ def torch_threads(n: int):
 
 AUDIT_BANDS = (2.5, 4.0)  # [m] range bands of the map audit: the blind zone near the robot, the rest of its reach
 ANOMALY_BIN, ANOMALY_BINS = 0.05, 200  # the audit's histogram of the anomaly layer: 0-10 (GSAT: d / r), the last open
+# [m] the audit's bins of a free cell's distance to the nearest obstructed cell (the map's halo around obstacles)
+PROXIMITY_EDGES = (0.3, 0.6, 0.9, 1.2, 1.8)
 
 
 class MapAudit:
@@ -502,7 +504,9 @@ class MapAudit:
     truth) it calls obstacles (traversability < threshold: false obstacles, which get a robot stuck) and
     how many blocked cells it calls free (missed obstacles, which it drives into), and the median of the
     map's anomaly layer over each class's free and blocked cells (GSAT: d / r, where in the latent they
-    lie; the baselines: 1 - traversability). Single scans, before the rolling costmap fuses them.
+    lie; the baselines: 1 - traversability). Single scans, before the rolling costmap fuses them. Also
+    (`proximity_table`) the share of free cells called obstacles by their distance to the nearest obstructed cell:
+    how far a map's obstacles spread onto the drivable ground around them, which closes the gaps between them.
     """
 
     def __init__(self, method, model: PlatformModel, grid: Grid, classes: np.ndarray, threshold: float = 0.5,
@@ -522,6 +526,15 @@ class MapAudit:
         self.counts = np.zeros((len(self.class_names), len(self.bands), 4), np.int64)
         # histogram (class, band, free | blocked, bin) of the map's anomaly layer (GSAT: d / r), for its medians
         self.anomaly_hist = np.zeros((len(self.class_names), len(self.bands), 2, ANOMALY_BINS), np.int64)
+        # free cells and those called obstacles (bin, 2) by the distance to the nearest obstructed cell
+        # (`PROXIMITY_EDGES`, the last bin open); the obstructed cells are the truth's tall vegetation, steps and
+        # objects, not its steep ground
+        self.proximity_edges = PROXIMITY_EDGES
+        self.proximity = np.zeros((len(PROXIMITY_EDGES) + 1, 2), np.int64)
+        from scipy import ndimage
+
+        res = model.f.grid.resolution
+        self.obstacle_distance = (ndimage.distance_transform_edt(~model.obstructed) * res).astype(np.float32)
 
     def reset(self) -> None:
         """A new mission: the wrapped method forgets what it fused (`gsat.sim.nav.reset_method`)."""
@@ -538,6 +551,10 @@ class MapAudit:
         n = self.counts.shape[0] * self.counts.shape[1]
         for j, mask in enumerate((~blocked, ~blocked & ~free_called, blocked, blocked & free_called)):
             self.counts[..., j] += np.bincount(key[mask], minlength=n).reshape(self.counts.shape[:2])
+        free = ~blocked
+        near = np.digitize(self.obstacle_distance[ix, iy][use][free], self.proximity_edges)  # (F,) bin
+        self.proximity[:, 0] += np.bincount(near, minlength=len(self.proximity))
+        self.proximity[:, 1] += np.bincount(near[~free_called[free]], minlength=len(self.proximity))
         anomaly = lm.anomaly.ravel()[use]
         fin = np.isfinite(anomaly)
         bins = np.clip(np.floor(anomaly[fin] / ANOMALY_BIN), 0, ANOMALY_BINS - 1).astype(np.int64)
@@ -570,6 +587,28 @@ class MapAudit:
             if rows:
                 out[name] = rows
         return out
+
+
+    def proximity_table(self) -> dict:
+        """{bin: {free, false_obstacle}}: free cells and the share called obstacles, by their distance to the nearest
+        obstructed cell (how far the map's obstacles spread onto the ground around them)."""
+        lo = (0.0, *self.proximity_edges)
+        labels = [f"{a:g}-{b:g}m" for a, b in zip(lo[:-1], self.proximity_edges, strict=True)] + [f">{lo[-1]:g}m"]
+        return {label: {"free": int(free), "false_obstacle": round(int(fo) / int(free), 3) if free else None}
+                for label, (free, fo) in zip(labels, self.proximity, strict=True)}
+
+
+def proximity_table(tables: dict[str, dict]) -> str:
+    """Markdown: each method's false-obstacle rate by a free cell's distance to the nearest obstructed cell."""
+    names = list(tables)
+    bins = list(next(iter(tables.values()))) if tables else []
+    rows = ["| distance to the nearest obstacle | " + " | ".join(LABELS.get(n, n) for n in names) + " |",
+            "|" + "---|" * (1 + len(names))]
+    for b in bins:
+        cells = [tables[n][b] for n in names]
+        rows.append(f"| {b} | " + " | ".join("-" if c["false_obstacle"] is None else
+                                             f"{c['false_obstacle']:.2f} ({c['free']})" for c in cells) + " |")
+    return "\n".join(rows)
 
 
 CORRECTIONS = ("false", "missed")  # what `MapCorrection` takes from the truth
@@ -765,10 +804,11 @@ def build_methods(spec: RunSpec) -> dict:
 
 @dataclass
 class MissionOutcome:
-    """One mission's result and what its maps added to the audit (counts, anomaly histogram) and corrections."""
+    """One mission's result and what its maps added to the audit (counts, anomaly histogram, proximity) and
+    corrections."""
 
     result: TrialResult
-    audit: tuple[np.ndarray, np.ndarray] | None
+    audit: tuple[np.ndarray, np.ndarray, np.ndarray] | None
     corrected: int
 
 
@@ -819,9 +859,9 @@ class NavSetup:
         audit = None
         if name in self.audits:
             a = self.audits[name]
-            audit = (a.counts.copy(), a.anomaly_hist.copy())
-            a.counts[...] = 0
-            a.anomaly_hist[...] = 0
+            audit = (a.counts.copy(), a.anomaly_hist.copy(), a.proximity.copy())
+            for v in (a.counts, a.anomaly_hist, a.proximity):
+                v[...] = 0
         corrected = 0
         if name in self.corrections:
             corrected, self.corrections[name].corrected = self.corrections[name].corrected, 0
@@ -836,12 +876,13 @@ class NavSetup:
         with torch_threads(1):
             return self._draw.trial(i)
 
-    def audit_table(self, name: str, sums: list[np.ndarray] | None) -> dict:
-        """`MapAudit.table` of method `name` over the summed (counts, anomaly histogram) of its missions."""
+    def audit_table(self, name: str, sums: list[np.ndarray] | None) -> tuple[dict, dict]:
+        """`MapAudit.table` and `proximity_table` of method `name` over the summed (counts, anomaly histogram,
+        proximity) of its missions."""
         a = self.audits[name]
         if sums is not None:
-            a.counts[...], a.anomaly_hist[...] = sums
-        return a.table()
+            a.counts[...], a.anomaly_hist[...], a.proximity[...] = sums
+        return a.table(), a.proximity_table()
 
 
 def mission_jobs(jobs: int, tasks: int) -> int:
@@ -1024,9 +1065,13 @@ def navigate(
     out["table"] = table_iii(summaries)
     out["paired"] = paired_comparisons(results)
     if audit:
-        tables = {name: setup.audit_table(name, audit_sums.get(name)) for name in names}
+        both = {name: setup.audit_table(name, audit_sums.get(name)) for name in names}
+        tables = {name: t for name, (t, _) in both.items()}
+        near = {name: p for name, (_, p) in both.items()}
         out.update({f"{name}_map_audit": t for name, t in tables.items()})
+        out.update({f"{name}_false_obstacles_by_obstacle_distance": p for name, p in near.items()})
         out["audit_table"] = audit_table(tables)
+        out["proximity_table"] = proximity_table(near)
     out["sim_steps"] = int(steps)
     out["wall_s"] = round(time.perf_counter() - t_start, 2)
     out["trial_specs"] = [{"trial": t.index, "start": [round(float(v), 3) for v in t.start],
