@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from pathlib import Path
 
@@ -225,3 +226,23 @@ def test_bush_goals_put_the_operator_in_low_bushes():
         assert not world.models["legged"].blocked[ix, iy].any()
         shares.append(float(np.mean(world.rasters["veg_kind"][ix, iy] == LOW_BUSH_VEG)))
     assert shares[1] > shares[0] + 0.05, shares
+
+
+def test_clearance_cost_sets_how_wide_a_berth_the_operator_gives_obstacles():
+    """drive.clearance_cost: the route cost near obstacles; 0 leaves only the platform's radius."""
+    from gsat.config import ConfigError
+    from gsat.sim.route import make_planner
+
+    cfg = sim_config("hill", ["world.size=60"], "legged")
+    world = build_world("hill", 2, cfg)
+    model = world.models["legged"]
+    wide = make_planner(world, model, cfg.drive, 1, 1)
+    close = make_planner(world, model, dataclasses.replace(cfg.drive, clearance_cost=0.0), 1, 1)
+    assert np.array_equal(wide.allowed, close.allowed)  # the radius still holds
+    ok = wide.allowed
+    # 3 per metre of path at the radius, falling linearly to nothing at 1.5 m of clearance
+    extra = wide.cost[ok] - close.cost[ok]
+    assert np.allclose(extra, 3.0 * np.clip(1.5 - wide.clearance[ok], 0.0, None))
+    assert extra.max() > 2.0 and np.all(extra[wide.clearance[ok] >= 1.5] == 0.0)
+    with pytest.raises(ConfigError, match="drive.clearance_cost"):
+        sim_config("hill", ["drive.clearance_cost=-1"], "legged")

@@ -233,6 +233,10 @@ class DriveConfig:
     grass_share: float = 0.35  # wheeled: share of goals on open grass beside the trail (RELLIS-like driving)
     plan_resolution: float = 0.4  # [m] planning grid
     tau_cost: float = 8.0  # route cost per metre of (1 - ground-truth tau): how much the operator avoids hard ground
+    # route cost per metre of max(0, clearance_soft - clearance) [per m of path and m of clearance]: how wide a
+    # berth the operator gives obstacles beyond the platform's radius (0: it passes them as closely as allowed)
+    clearance_cost: float = 3.0
+    clearance_soft: float = 1.5  # [m]
     drift: float = 0.0  # SLAM drift: translation random walk [m per sqrt(m) travelled]
     drift_yaw_deg: float = 0.0  # [deg per sqrt(m)] heading random walk
     substeps: int = 5  # integration steps per 0.1 s frame
@@ -428,6 +432,9 @@ def validate(cfg: SimConfig) -> None:
         raise ConfigError("drive: need 0 < speed_min <= speed_mean <= speed_max")
     if d.substeps < 1:
         raise ConfigError("drive.substeps: must be at least 1")
+    if d.clearance_cost < 0.0 or d.clearance_soft <= 0.0:
+        raise ConfigError(f"drive.clearance_cost must be >= 0 and drive.clearance_soft > 0 [m], got "
+                          f"{d.clearance_cost} and {d.clearance_soft}")
     for name in ("excursion_share", "low_bush_share", "grass_share", "cross_country_share", "bush_goal_share",
                  "slope_share"):
         if not 0.0 <= getattr(d, name) <= 1.0:

@@ -67,7 +67,7 @@ def make_planner(world, model: PlatformModel, cfg: DriveConfig, direction: int, 
         + model.cfg.off_trail_cost * ~on
         + model.cfg.bush_cost * (r["veg_kind"] == LOW_BUSH_VEG)
         + 4.0 * main * ((t.trail_lat - lat_pref) / hw) ** 2
-        + 3.0 * np.clip(1.5 - clearance, 0.0, 1.5)
+        + cfg.clearance_cost * np.clip(cfg.clearance_soft - clearance, 0.0, cfg.clearance_soft)
     )
     cost = np.where(allowed, cost, np.inf)
     return Planner(grid, cost, clearance, allowed)
