@@ -529,12 +529,11 @@ class MapAudit:
         # free cells and those called obstacles (bin, 2) by the distance to the nearest obstructed cell
         # (`PROXIMITY_EDGES`, the last bin open); the obstructed cells are the truth's tall vegetation, steps and
         # objects, not its steep ground
-        self.proximity_edges = PROXIMITY_EDGES
         self.proximity = np.zeros((len(PROXIMITY_EDGES) + 1, 2), np.int64)
         from scipy import ndimage
 
         res = model.f.grid.resolution
-        self.obstacle_distance = (ndimage.distance_transform_edt(~model.obstructed) * res).astype(np.float32)
+        self.obstacle_distance = (ndimage.distance_transform_edt(~model.obstructed) * res).astype(np.float32)  # [m]
 
     def reset(self) -> None:
         """A new mission: the wrapped method forgets what it fused (`gsat.sim.nav.reset_method`)."""
@@ -552,7 +551,7 @@ class MapAudit:
         for j, mask in enumerate((~blocked, ~blocked & ~free_called, blocked, blocked & free_called)):
             self.counts[..., j] += np.bincount(key[mask], minlength=n).reshape(self.counts.shape[:2])
         free = ~blocked
-        near = np.digitize(self.obstacle_distance[ix, iy][use][free], self.proximity_edges)  # (F,) bin
+        near = np.digitize(self.obstacle_distance[ix, iy][use][free], PROXIMITY_EDGES)  # (F,) bin
         self.proximity[:, 0] += np.bincount(near, minlength=len(self.proximity))
         self.proximity[:, 1] += np.bincount(near[~free_called[free]], minlength=len(self.proximity))
         anomaly = lm.anomaly.ravel()[use]
@@ -588,12 +587,11 @@ class MapAudit:
                 out[name] = rows
         return out
 
-
     def proximity_table(self) -> dict:
         """{bin: {free, false_obstacle}}: free cells and the share called obstacles, by their distance to the nearest
         obstructed cell (how far the map's obstacles spread onto the ground around them)."""
-        lo = (0.0, *self.proximity_edges)
-        labels = [f"{a:g}-{b:g}m" for a, b in zip(lo[:-1], self.proximity_edges, strict=True)] + [f">{lo[-1]:g}m"]
+        lo = (0.0, *PROXIMITY_EDGES)
+        labels = [f"{a:g}-{b:g}m" for a, b in zip(lo[:-1], PROXIMITY_EDGES, strict=True)] + [f">{lo[-1]:g}m"]
         return {label: {"free": int(free), "false_obstacle": round(int(fo) / int(free), 3) if free else None}
                 for label, (free, fo) in zip(labels, self.proximity, strict=True)}
 
@@ -876,13 +874,12 @@ class NavSetup:
         with torch_threads(1):
             return self._draw.trial(i)
 
-    def audit_table(self, name: str, sums: list[np.ndarray] | None) -> tuple[dict, dict]:
-        """`MapAudit.table` and `proximity_table` of method `name` over the summed (counts, anomaly histogram,
-        proximity) of its missions."""
+    def summed_audit(self, name: str, sums: list[np.ndarray] | None) -> MapAudit:
+        """Method `name`'s `MapAudit` holding the summed (counts, anomaly histogram, proximity) of its missions."""
         a = self.audits[name]
         if sums is not None:
             a.counts[...], a.anomaly_hist[...], a.proximity[...] = sums
-        return a.table(), a.proximity_table()
+        return a
 
 
 def mission_jobs(jobs: int, tasks: int) -> int:
@@ -1065,9 +1062,9 @@ def navigate(
     out["table"] = table_iii(summaries)
     out["paired"] = paired_comparisons(results)
     if audit:
-        both = {name: setup.audit_table(name, audit_sums.get(name)) for name in names}
-        tables = {name: t for name, (t, _) in both.items()}
-        near = {name: p for name, (_, p) in both.items()}
+        audits = {name: setup.summed_audit(name, audit_sums.get(name)) for name in names}
+        tables = {name: a.table() for name, a in audits.items()}
+        near = {name: a.proximity_table() for name, a in audits.items()}
         out.update({f"{name}_map_audit": t for name, t in tables.items()})
         out.update({f"{name}_false_obstacles_by_obstacle_distance": p for name, p in near.items()})
         out["audit_table"] = audit_table(tables)
