@@ -13,6 +13,7 @@ from gsat.bev import (
     Grid,
     GridAlignmentError,
     _sort_by_cell,
+    below_overhang,
     crop_points,
     feature_spread,
     local_ground,
@@ -524,3 +525,57 @@ def test_pillar_points_with_the_slope_add_it_as_the_last_per_pillar_column():
     assert feature_spread(True, True, True).shape == (3, 10) and not feature_spread(True, True, True)[:, 8:].any()
     empty = pillar_points(np.zeros((0, 3), np.float32), grid, slope_radius=0.45)
     assert empty.padded().features.shape == (0, M, N_FEATURES + 1)
+
+
+def test_below_overhang_drops_what_floats_above_the_local_ground_and_keeps_a_ramp():
+    grid = Grid.centered(3.0, 3.0, 0.15)  # 20 x 20 cells
+    cells = np.array([0, 0, 1, 5 * 20 + 5, 5 * 20 + 8, 5 * 20 + 12, 5 * 20 + 12])  # linear ix * ny + iy
+    z = np.float32([0.0, 1.0, 1.3, -0.5, 0.8, 2.0, 2.1])
+    keep = below_overhang(cells, z, grid, height=1.2, radius=0.45)  # half-width 3 cells
+    # cell 0 and 1 share the ground 0.0: 1.0 stays, 1.3 floats; (5,8) sees (5,5)'s -0.5, so 0.8 floats;
+    # (5,12) is four cells from (5,8): its own lowest point is its ground.
+    np.testing.assert_array_equal(keep, [True, True, False, True, False, True, True])
+    ix, iy = np.meshgrid(np.arange(20), np.arange(20), indexing="ij")
+    ramp = (0.45 * grid.cell_centers()[0][ix]).astype(np.float32).reshape(-1)  # a 24 deg ramp along x
+    assert below_overhang((ix * 20 + iy).reshape(-1), ramp, grid, height=0.3, radius=0.45).all()
+
+
+def test_pillar_points_with_an_overhang_height_drop_crowns_and_keep_trunks():
+    rng = np.random.default_rng(5)
+    grid = Grid.centered(4.0, 4.0, 0.2)
+    ground = np.c_[rng.uniform(-2, 2, (8000, 2)), rng.uniform(-0.75, -0.74, 8000)]
+    crown = np.c_[rng.uniform(0.2, 1.8, (1500, 2)), rng.uniform(1.0, 1.8, 1500)]  # 1.75-2.55 m above the ground
+    trunk = np.c_[rng.uniform(-1.2, -1.0, (400, 2)), rng.uniform(-0.75, 1.9, 400)]
+    cloud = np.vstack([ground, crown, trunk]).astype(np.float32)
+    plain = pillar_points(cloud, grid, seed=1)
+    pp = pillar_points(cloud, grid, seed=1, overhang_height=1.2)
+    ref = pillar_points(cloud[below_overhang_ref(cloud, grid, 1.2, 0.45)], grid, seed=1)
+    for a in ("points", "counts", "coords", "offsets", "z_max"):  # = the plain pillars of the kept points
+        np.testing.assert_array_equal(getattr(pp, a), getattr(ref, a))
+    cx, cy = grid.cell_centers()
+    def beneath(p):  # cells well inside the crown's footprint
+        x, y = cx[p.coords[:, 0]], cy[p.coords[:, 1]]
+        return (x > 0.4) & (x < 1.6) & (y > 0.4) & (y < 1.6)
+
+    assert pp.z_max[beneath(pp)].max() < -0.7 and plain.z_max[beneath(plain)].min() > 0.9
+    stem = (cx[pp.coords[:, 0]] < -0.9) & (cx[pp.coords[:, 0]] > -1.3) & (cy[pp.coords[:, 1]] < -0.9) & (
+        cy[pp.coords[:, 1]] > -1.3)
+    assert pp.z_max[stem].max() == pytest.approx(0.45, abs=0.05)  # the trunk up to 1.2 m above the ground
+    np.testing.assert_array_equal(pillar_points(cloud, grid, seed=1, overhang_height=0.0).points, plain.points)
+    perm = rng.permutation(len(cloud))
+    np.testing.assert_array_equal(pillar_points(cloud[perm], grid, seed=1, overhang_height=1.2).points, pp.points)
+
+
+def below_overhang_ref(points: np.ndarray, grid: Grid, height: float, radius: float) -> np.ndarray:
+    """Per-point reference of `below_overhang` on a cloud: loops over the occupied cells."""
+    ix, iy, inside = grid.cell_index(points)
+    half = int(round(radius / grid.resolution))
+    keep = np.ones(len(points), dtype=bool)
+    low = {}
+    for i, j, z in zip(ix[inside], iy[inside], points[inside, 2], strict=True):
+        low[(i, j)] = min(low.get((i, j), np.inf), z)
+    for k in np.flatnonzero(inside):
+        i, j = ix[k], iy[k]
+        ground = min(v for (a, b), v in low.items() if abs(a - i) <= half and abs(b - j) <= half)
+        keep[k] = points[k, 2] <= ground + np.float32(height)
+    return keep

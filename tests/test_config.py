@@ -107,6 +107,11 @@ def test_shipped_legged_config_changes_only_its_four_settings():
     with pytest.raises(ConfigError, match="model.ground_radius"):
         apply_overrides(Config(), ["model.ground_radius=-0.5"])
     assert Config().model.slope_radius == 0.0  # no slope feature, as the paper
+    assert Config().pillars.overhang_height == 0.0  # every height kept, as the paper
+    assert apply_overrides(Config(), ["pillars.overhang_height=1.2"]).pillars.overhang_height == 1.2
+    for bad in ("pillars.overhang_height=-0.1", "pillars.overhang_radius=0"):
+        with pytest.raises(ConfigError, match="pillars.overhang"):
+            apply_overrides(Config(), [bad])
     assert apply_overrides(Config(), ["model.slope_radius=0.45"]).model.slope_radius == 0.45
     with pytest.raises(ConfigError, match="model.slope_radius"):
         apply_overrides(Config(), ["model.slope_radius=-1"])

@@ -45,7 +45,7 @@ def _randomize_bn(net: torch.nn.Module, seed: int = 0) -> None:
 
 
 def _checkpoint(path, length: float = 6.0, seed: int = 0, cell_skip: str | None = None, ground_radius: float = 0.0,
-                permeability: bool = False, slope_radius: float = 0.0):
+                permeability: bool = False, slope_radius: float = 0.0, overhang_height: float = 0.0):
     """A minimal gsat checkpoint (model, hypersphere, config, grid, epoch) of an untrained network."""
     cfg = Config()
     if cell_skip is not None:
@@ -53,6 +53,7 @@ def _checkpoint(path, length: float = 6.0, seed: int = 0, cell_skip: str | None 
     cfg.model.ground_radius = ground_radius
     cfg.model.permeability = permeability
     cfg.model.slope_radius = slope_radius
+    cfg.pillars.overhang_height = overhang_height
     cfg.grid.length_x = cfg.grid.length_y = length
     grid = Grid.centered(length, length, cfg.grid.resolution)
     torch.manual_seed(seed)
@@ -141,11 +142,12 @@ def test_onnx_export_of_a_checkpoint_matches_torch_and_carries_metadata(tmp_path
         export_onnx(ckpt, tmp_path / "old.onnx", opset=13)
 
 
-@pytest.mark.parametrize(("ground_radius", "permeability", "slope_radius"),
-                         [(0.0, False, 0.0), (0.6, False, 0.0), (0.6, True, 0.0), (0.0, True, 0.45)])
-def test_onnx_predictor_equals_gsat_predictor(tmp_path, ground_radius, permeability, slope_radius):
+@pytest.mark.parametrize(("ground_radius", "permeability", "slope_radius", "overhang_height"),
+                         [(0.0, False, 0.0, 0.0), (0.6, False, 0.0, 0.0), (0.6, True, 0.0, 0.0),
+                          (0.0, True, 0.45, 0.0), (0.0, True, 0.0, 0.5)])
+def test_onnx_predictor_equals_gsat_predictor(tmp_path, ground_radius, permeability, slope_radius, overhang_height):
     ckpt = _checkpoint(tmp_path / "last.pt", seed=2, ground_radius=ground_radius, permeability=permeability,
-                       slope_radius=slope_radius)
+                       slope_radius=slope_radius, overhang_height=overhang_height)
     torch_pred = GSATPredictor.from_checkpoint(ckpt)  # trained grid, unfused network
     n_in = 7 + (ground_radius > 0) + permeability + (slope_radius > 0)
     assert torch_pred.net.pillar_encoder.linear.in_features == n_in
@@ -154,6 +156,15 @@ def test_onnx_predictor_equals_gsat_predictor(tmp_path, ground_radius, permeabil
     assert onnx_pred.grid == torch_pred.grid and onnx_pred.radius == pytest.approx(torch_pred.radius)
     assert onnx_pred.ground_radius == ground_radius and onnx_pred.permeability == permeability
     assert onnx_pred.slope_radius == slope_radius and torch_pred.slope_radius == slope_radius
+    assert onnx_pred.overhang_height == overhang_height == torch_pred.overhang_height
+    if overhang_height > 0:  # a canopy 0.8 m over the ground is dropped
+        pts = synthetic_scan(seed=5, n_ground=12000, max_range=5.0, height=1.0)
+        rng = np.random.default_rng(0)
+        canopy = np.c_[rng.uniform(0.5, 1.5, (300, 2)), np.full(300, -0.2), np.zeros(300)].astype(np.float32)
+        pts = np.vstack([pts, canopy])
+        plain = GSATPredictor.from_checkpoint(_checkpoint(tmp_path / "plain.pt", seed=2, permeability=permeability))
+        high, low = plain.pillar_points(pts), torch_pred.pillar_points(pts)
+        assert low.z_max.max() < -0.6 and high.z_max.max() == pytest.approx(-0.2)  # the ground: -1 +- 0.15 m
     for seed in (5, 6):  # scans the export never saw (another number of pillars)
         pts = synthetic_scan(seed=seed, n_ground=12000, max_range=5.0, height=1.0)
         want = torch_pred.predict(pts)

@@ -236,6 +236,16 @@ def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world
     assert all(r["false_obstacle"] in (1.0, None) for r in pc.values()) and pc.keys() == pa.keys()
     near = proximity_table({"truth": pa, "all blocked": pc})
     assert "| 0-0.3m | 0.00 (" in near and "| 1.00 (" in near
+    # The same split by the terrain class of the nearest obstructed cell: the classes' counts add up to the
+    # table's, and each class holds the free cells whose nearest obstacle it is.
+    ka, kc = a.proximity_by_class(), c.proximity_by_class()
+    assert ka.keys() == kc.keys() and set(ka) <= set(a.class_names) and len(ka) >= 2
+    for b in pa:
+        assert sum(rows[b]["free"] for rows in ka.values()) == pa[b]["free"]
+        assert all(rows[b]["false_obstacle"] in (1.0, None) for rows in kc.values())
+    nearest = a.obstacle_class[model.obstructed]  # an obstructed cell is its own nearest obstacle
+    assert (nearest == classes[model.obstructed]).all()
+    assert "| 0-0.3m |" in proximity_table(ka, {}) and list(ka)[0] in proximity_table(ka, {})
 
     # The anomaly layer's medians per class: the truth's is 1 - traversability (free 0, blocked 1).
     for rows in ta.values():
@@ -316,6 +326,9 @@ def test_short_dem_trav_mission_runs_and_is_deterministic():
     assert sum(r["free"] for r in near.values()) == sum(r["free"] for rows in a["dem-trav_map_audit"].values()
                                                         for r in rows.values())
     assert "| >1.8m |" in a["proximity_table"] and "proximity_table" not in b
+    by_class = a["dem-trav_false_obstacles_by_obstacle_class"]
+    assert sum(rows[k]["free"] for rows in by_class.values() for k in rows) == sum(r["free"] for r in near.values())
+    assert "| 0-0.3m |" in a["proximity_class_tables"]["dem-trav"]
     assert a["per_trial"][0]["steps"] == 60 or a["dem-trav_success"] == 1
     for key in ("steps", "path_length_m", "collisions", "reason"):
         assert a["per_trial"][0][key] == b["per_trial"][0][key]

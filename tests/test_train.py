@@ -103,6 +103,21 @@ def test_the_extra_point_features_train_and_map(cache, tmp_path, ground_radius, 
     assert np.isfinite(layers.traversability[layers.observed]).all() and layers.observed.sum() > 100
 
 
+def test_the_overhang_height_reaches_the_samples_pillars(cache):
+    from gsat.bev import local_ground
+
+    cfg = tiny_cfg()
+    grid = model_grid(cfg)
+    plain = SampleDataset(cache, ["01"], sample_params(cfg, grid, train=False, labels=False))[0].pillars
+    cfg.pillars.overhang_height = 0.3
+    params = sample_params(cfg, grid, train=False, labels=False)
+    assert (params.overhang_height, params.overhang_radius) == (0.3, 0.45)
+    low = SampleDataset(cache, ["01"], params)[0].pillars
+    ground = local_ground(plain.cell_index(), -plain.offsets[:, 2], grid, 0.45)  # under the mean z: a bound
+    assert (plain.z_max - ground).max() > 0.5  # the scan holds points well above their ground ...
+    assert low.z_max.max() < plain.z_max.max() and len(low.counts) <= len(plain.counts)  # ... which are dropped
+
+
 def test_run_directory_and_checkpoint_contents(cache, tmp_path):
     cfg = tiny_cfg()
     cfg.hypersphere.center_every = 2

@@ -338,6 +338,8 @@ def pillar_points(
     ground_radius: float = 0.0,
     permeability: bool = False,
     slope_radius: float = 0.0,
+    overhang_height: float = 0.0,
+    overhang_radius: float = 0.45,
 ) -> PillarPoints:
     """Crop points (N, >=3) to the grid and z range, group them into pillars, keep a seeded random subset of M.
 
@@ -347,7 +349,9 @@ def pillar_points(
     also gives each pillar its local ground height (`local_ground`, the feature z - ground); `permeability`
     its ray permeability (`gsat.permeability`: every finite point of `points` is a ray from the sensor at the
     origin, so the points must be in the levelled sensor frame); slope_radius > 0 [m] its local ground slope
-    (`local_slope`; levelled points, z up).
+    (`local_slope`; levelled points, z up). overhang_height > 0 [m] also drops the points higher than that
+    above their local ground (`below_overhang`, the lowest point within overhang_radius [m]): crowns and
+    branches the platform passes under; the permeability still counts their rays.
     """
     m = int(max_points)
     nx, ny, res = grid.nx, grid.ny, grid.resolution
@@ -386,6 +390,10 @@ def pillar_points(
         fy *= np.float32(res)
         fy += np.float32(grid.y_min + 0.5 * res)
         y -= fy
+    if overhang_height > 0:  # before everything else: the dropped points are in no pillar's statistics
+        keep[idx] = below_overhang(key[idx], z[idx], grid, overhang_height, overhang_radius)
+        idx = np.flatnonzero(keep)  # (n,) never empty: the lowest point of the scan stays
+        n = len(idx)
 
     # Random order within a cell from the points' own bits (x_l, y_l, z): independent of the input order.
     everything = n == len(x)  # already cropped (the mapping path): no gathers
@@ -442,6 +450,24 @@ def pillar_points(
     coords[:, 0] = cells // ny
     coords[:, 1] = cells - coords[:, 0] * ny
     return PillarPoints(pts, kept_counts.astype(np.int32), coords, offsets, top, grid, m, cells, ground, perm, slope)
+
+
+def below_overhang(cells: np.ndarray, z: np.ndarray, grid: Grid, height: float, radius: float) -> np.ndarray:
+    """Mask (n,) of the points at most `height` [m] above their local ground: the lowest z of the points in a
+    square of half-width radius [m] around their cell (cells (n,) linear indices ix * ny + iy, z (n,) [m]).
+
+    What a platform passes under (tree crowns, branches) is not an obstacle to it, and nothing below lets a
+    pillar's statistics tell such a cell from a solid one; costmaps drop such points alike (nav2's
+    max_obstacle_height, above the ground rather than the sensor here, so that uphill ground is kept). A cell
+    whose every point floats that high above its neighbours' ground loses its pillar (unknown).
+    """
+    from scipy.ndimage import minimum_filter  # local: keeps `import gsat.bev` light
+
+    half = max(1, int(round(radius / grid.resolution)))  # [cells]
+    low = np.full(grid.nx * grid.ny, np.inf, dtype=np.float32)
+    np.minimum.at(low, cells.astype(np.intp), z)
+    ground = minimum_filter(low.reshape(grid.nx, grid.ny), size=2 * half + 1, mode="constant", cval=np.inf)
+    return z <= ground.reshape(-1)[cells] + np.float32(height)
 
 
 def local_ground(cells: np.ndarray, z_low: np.ndarray, grid: Grid, radius: float) -> np.ndarray:

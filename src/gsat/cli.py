@@ -357,7 +357,7 @@ def cmd_bench(args) -> int:
 def cmd_navigate(args) -> int:
     """Closed-loop DWA navigation benchmark in the simulator (paper Table III); --prepare trains the models first."""
     from gsat.nav_stats import comparison_line
-    from gsat.navigate import TrialParams, navigate, prepare_nav_models, split_nav_overrides
+    from gsat.navigate import LABELS, TrialParams, navigate, prepare_nav_models, split_nav_overrides
 
     if args.prepare:
         if not args.models:
@@ -405,6 +405,8 @@ def cmd_navigate(args) -> int:
     if "proximity_table" in result:
         print("\nFree cells called obstacles by their distance to the nearest obstructed cell (tall vegetation, "
               "steps, objects; single scans, cells counted):\n" + result["proximity_table"])
+    for name, text in (result.get("proximity_class_tables") or {}).items():
+        print(f"\nThe same for {LABELS.get(name, name)}, by the terrain class of that nearest obstructed cell:\n{text}")
     return 0
 
 

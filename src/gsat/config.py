@@ -53,6 +53,11 @@ class PillarConfig:
 
     max_points: int = 32  # M
     seed: int = 0  # seed of the random subset when a pillar holds more than M points
+    # > 0: points more than this above their local ground (the lowest point within overhang_radius) are dropped
+    # before pillarization: tree crowns and branches the platform passes under (`gsat.bev.below_overhang`;
+    # beyond the paper, which keeps the whole z range)
+    overhang_height: float = 0.0  # [m]
+    overhang_radius: float = 0.45  # [m]
 
 
 @dataclass
@@ -314,6 +319,9 @@ def _validate(cfg: Config) -> None:
         raise ConfigError("loss.split_scale: must be positive (1: the paper's split at the radius)")
     if cfg.model.backbone_convs < 0 or cfg.model.backbone_dilation < 1:
         raise ConfigError("model.backbone_convs must be >= 0 and model.backbone_dilation >= 1")
+    if cfg.pillars.overhang_height < 0 or cfg.pillars.overhang_radius <= 0:
+        raise ConfigError("pillars.overhang_height must be >= 0 [m] (0: keep every height, as the paper) and "
+                          "pillars.overhang_radius > 0 [m]")
     if cfg.model.ground_radius < 0:
         raise ConfigError("model.ground_radius: must be >= 0 [m] (0: the paper's 7 point features)")
     if cfg.model.slope_radius < 0:

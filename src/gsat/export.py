@@ -406,6 +406,8 @@ def predictor_metadata(predictor, source: str = "") -> dict[str, str]:
         "ground_radius": float(predictor.ground_radius),
         "permeability": bool(predictor.permeability),
         "slope_radius": float(predictor.slope_radius),
+        "overhang_height": float(predictor.overhang_height),
+        "overhang_radius": float(predictor.overhang_radius),
         "empty_unknown": bool(predictor.empty_unknown),
         "gsat_version": __version__,
         "source": str(source),

@@ -506,7 +506,9 @@ class MapAudit:
     map's anomaly layer over each class's free and blocked cells (GSAT: d / r, where in the latent they
     lie; the baselines: 1 - traversability). Single scans, before the rolling costmap fuses them. Also
     (`proximity_table`) the share of free cells called obstacles by their distance to the nearest obstructed cell:
-    how far a map's obstacles spread onto the drivable ground around them, which closes the gaps between them.
+    how far a map's obstacles spread onto the drivable ground around them, which closes the gaps between them;
+    and the same split by the terrain class of that nearest obstructed cell (`proximity_by_class`: tree
+    trunks, rock, high bushes, other objects, ...), which tells whose surroundings the map blocks.
     """
 
     def __init__(self, method, model: PlatformModel, grid: Grid, classes: np.ndarray, threshold: float = 0.5,
@@ -526,14 +528,16 @@ class MapAudit:
         self.counts = np.zeros((len(self.class_names), len(self.bands), 4), np.int64)
         # histogram (class, band, free | blocked, bin) of the map's anomaly layer (GSAT: d / r), for its medians
         self.anomaly_hist = np.zeros((len(self.class_names), len(self.bands), 2, ANOMALY_BINS), np.int64)
-        # free cells and those called obstacles (bin, 2) by the distance to the nearest obstructed cell
-        # (`PROXIMITY_EDGES`, the last bin open); the obstructed cells are the truth's tall vegetation, steps and
-        # objects, not its steep ground
-        self.proximity = np.zeros((len(PROXIMITY_EDGES) + 1, 2), np.int64)
+        # free cells and those called obstacles (class, bin, 2) by the terrain class of the nearest obstructed cell
+        # and the distance to it (`PROXIMITY_EDGES`, the last bin open); the obstructed cells are the truth's tall
+        # vegetation, steps and objects, not its steep ground
+        self.proximity = np.zeros((len(self.class_names), len(PROXIMITY_EDGES) + 1, 2), np.int64)
         from scipy import ndimage
 
         res = model.f.grid.resolution
-        self.obstacle_distance = (ndimage.distance_transform_edt(~model.obstructed) * res).astype(np.float32)  # [m]
+        dist, (jx, jy) = ndimage.distance_transform_edt(~model.obstructed, return_indices=True)
+        self.obstacle_distance = (dist * res).astype(np.float32)  # (nx, ny) [m]
+        self.obstacle_class = self.classes[jx, jy]  # (nx, ny) terrain class of the nearest obstructed cell
 
     def reset(self) -> None:
         """A new mission: the wrapped method forgets what it fused (`gsat.sim.nav.reset_method`)."""
@@ -551,9 +555,12 @@ class MapAudit:
         for j, mask in enumerate((~blocked, ~blocked & ~free_called, blocked, blocked & free_called)):
             self.counts[..., j] += np.bincount(key[mask], minlength=n).reshape(self.counts.shape[:2])
         free = ~blocked
-        near = np.digitize(self.obstacle_distance[ix, iy][use][free], PROXIMITY_EDGES)  # (F,) bin
-        self.proximity[:, 0] += np.bincount(near, minlength=len(self.proximity))
-        self.proximity[:, 1] += np.bincount(near[~free_called[free]], minlength=len(self.proximity))
+        n_bins = self.proximity.shape[1]
+        near = (self.obstacle_class[ix, iy][use][free].astype(np.int64) * n_bins
+                + np.digitize(self.obstacle_distance[ix, iy][use][free], PROXIMITY_EDGES))  # (F,) class x bin
+        for j, mask in enumerate((slice(None), ~free_called[free])):
+            self.proximity[..., j] += np.bincount(near[mask], minlength=self.proximity[..., 0].size).reshape(
+                self.proximity.shape[:2])
         anomaly = lm.anomaly.ravel()[use]
         fin = np.isfinite(anomaly)
         bins = np.clip(np.floor(anomaly[fin] / ANOMALY_BIN), 0, ANOMALY_BINS - 1).astype(np.int64)
@@ -590,17 +597,30 @@ class MapAudit:
     def proximity_table(self) -> dict:
         """{bin: {free, false_obstacle}}: free cells and the share called obstacles, by their distance to the nearest
         obstructed cell (how far the map's obstacles spread onto the ground around them)."""
-        lo = (0.0, *PROXIMITY_EDGES)
-        labels = [f"{a:g}-{b:g}m" for a, b in zip(lo[:-1], PROXIMITY_EDGES, strict=True)] + [f">{lo[-1]:g}m"]
-        return {label: {"free": int(free), "false_obstacle": round(int(fo) / int(free), 3) if free else None}
-                for label, (free, fo) in zip(labels, self.proximity, strict=True)}
+        return proximity_rows(self.proximity.sum(axis=0))
+
+    def proximity_by_class(self) -> dict:
+        """{class: {bin: {free, false_obstacle}}}: `proximity_table` per terrain class of the nearest obstructed
+        cell, for the classes that are some free cell's nearest obstacle."""
+        return {name: proximity_rows(counts) for name, counts in zip(self.class_names, self.proximity, strict=True)
+                if counts[:, 0].any()}
 
 
-def proximity_table(tables: dict[str, dict]) -> str:
-    """Markdown: each method's false-obstacle rate by a free cell's distance to the nearest obstructed cell."""
+def proximity_rows(counts: np.ndarray) -> dict:
+    """{bin label: {free, false_obstacle}} of counts (bins, 2) [free cells, called obstacles] (`PROXIMITY_EDGES`)."""
+    lo = (0.0, *PROXIMITY_EDGES)
+    labels = [f"{a:g}-{b:g}m" for a, b in zip(lo[:-1], PROXIMITY_EDGES, strict=True)] + [f">{lo[-1]:g}m"]
+    return {label: {"free": int(free), "false_obstacle": round(int(fo) / int(free), 3) if free else None}
+            for label, (free, fo) in zip(labels, counts, strict=True)}
+
+
+def proximity_table(tables: dict[str, dict], labels: dict[str, str] | None = None) -> str:
+    """Markdown: each method's (column's) false-obstacle rate by a free cell's distance to the nearest obstructed
+    cell; labels: column headings (default: the methods' names in Table III)."""
     names = list(tables)
+    labels = LABELS if labels is None else labels
     bins = list(next(iter(tables.values()))) if tables else []
-    rows = ["| distance to the nearest obstacle | " + " | ".join(LABELS.get(n, n) for n in names) + " |",
+    rows = ["| distance to the nearest obstacle | " + " | ".join(labels.get(n, n) for n in names) + " |",
             "|" + "---|" * (1 + len(names))]
     for b in bins:
         cells = [tables[n][b] for n in names]
@@ -1065,10 +1085,13 @@ def navigate(
         audits = {name: setup.summed_audit(name, audit_sums.get(name)) for name in names}
         tables = {name: a.table() for name, a in audits.items()}
         near = {name: a.proximity_table() for name, a in audits.items()}
+        by_class = {name: a.proximity_by_class() for name, a in audits.items()}
         out.update({f"{name}_map_audit": t for name, t in tables.items()})
         out.update({f"{name}_false_obstacles_by_obstacle_distance": p for name, p in near.items()})
+        out.update({f"{name}_false_obstacles_by_obstacle_class": p for name, p in by_class.items()})
         out["audit_table"] = audit_table(tables)
         out["proximity_table"] = proximity_table(near)
+        out["proximity_class_tables"] = {name: proximity_table(t, {}) for name, t in by_class.items()}
     out["sim_steps"] = int(steps)
     out["wall_s"] = round(time.perf_counter() - t_start, 2)
     out["trial_specs"] = [{"trial": t.index, "start": [round(float(v), 3) for v in t.start],

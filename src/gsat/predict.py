@@ -71,7 +71,8 @@ def predictor_pillars(pred, points: np.ndarray) -> PillarPoints:
     """Compact pillars (seed 0) of a levelled scan for a predictor's grid, z range, M and extra point features."""
     return pillar_points(points, pred.grid, pred.z_range[0], pred.z_range[1], pred.max_points, seed=0,
                          ground_radius=pred.ground_radius, permeability=pred.permeability,
-                         slope_radius=pred.slope_radius)
+                         slope_radius=pred.slope_radius, overhang_height=pred.overhang_height,
+                         overhang_radius=pred.overhang_radius)
 
 
 class GSATPredictor:
@@ -81,7 +82,8 @@ class GSATPredictor:
 
     def __init__(self, net, center: torch.Tensor, radius: float, grid: Grid, z_range: tuple[float, float] = (-2, 2),
                  max_points: int = 32, device: str | torch.device = "cpu", empty_unknown: bool = True,
-                 ground_radius: float = 0.0, permeability: bool = False, slope_radius: float = 0.0):
+                 ground_radius: float = 0.0, permeability: bool = False, slope_radius: float = 0.0,
+                 overhang: tuple[float, float] = (0.0, 0.45)):
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         self.net.nx, self.net.ny = grid.nx, grid.ny  # fully convolutional: any grid of the trained resolution
@@ -92,6 +94,8 @@ class GSATPredictor:
         self.ground_radius = float(ground_radius)  # [m] > 0: the 8th point feature (`gsat.bev.local_ground`)
         self.permeability = bool(permeability)  # the ray permeability feature (`gsat.permeability`)
         self.slope_radius = float(slope_radius)  # [m] > 0: the local slope feature (`gsat.bev.local_slope`)
+        # [m] points higher than overhang_height above the lowest point within overhang_radius are dropped (> 0)
+        self.overhang_height, self.overhang_radius = (float(v) for v in overhang)
 
     @classmethod
     def from_checkpoint(cls, path: Path, grid: Grid | None = None, device: str | torch.device = "cpu",
@@ -110,7 +114,8 @@ class GSATPredictor:
             raise ValueError(f"{path}: trained at {trained.resolution} m cells, asked for {grid.resolution} m")
         return cls(net, sphere.center, float(sphere.radius), grid, z_range or (cfg.grid.z_min, cfg.grid.z_max),
                    cfg.pillars.max_points, device, cfg.model.empty_cells_unknown, cfg.model.ground_radius,
-                   cfg.model.permeability, cfg.model.slope_radius)
+                   cfg.model.permeability, cfg.model.slope_radius,
+                   (cfg.pillars.overhang_height, cfg.pillars.overhang_radius))
 
     def pillar_points(self, points: np.ndarray) -> PillarPoints:
         """Compact pillars of a levelled scan on the predictor's grid (seed 0)."""
@@ -133,7 +138,7 @@ class GSATPredictor:
     def pillar_settings(self) -> tuple:
         """What decides a scan's pillars (grid, z range, points per pillar, extra features); equal: same pillars."""
         return (self.grid, tuple(self.z_range), self.max_points, self.ground_radius, self.permeability,
-                self.slope_radius)
+                self.slope_radius, self.overhang_height, self.overhang_radius)
 
     @torch.inference_mode()
     def predict_pillars(self, pp: PillarPoints) -> LocalMap:
@@ -426,6 +431,8 @@ class OnnxPredictor:
         self.ground_radius = float(meta.get("ground_radius", 0.0))
         self.permeability = bool(meta.get("permeability", False))
         self.slope_radius = float(meta.get("slope_radius", 0.0))
+        self.overhang_height = float(meta.get("overhang_height", 0.0))
+        self.overhang_radius = float(meta.get("overhang_radius", 0.45))
         self.empty_unknown = bool(meta.get("empty_unknown", True))
 
     def pillar_points(self, points: np.ndarray) -> PillarPoints:

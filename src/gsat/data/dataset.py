@@ -54,6 +54,8 @@ class SampleParams:
     ground_radius: float = 0.0  # [m] > 0: the 8th point feature, height above the local ground
     permeability: bool = False  # the pillars' ray permeability as a further point feature
     slope_radius: float = 0.0  # [m] > 0: the pillars' local ground slope as a further point feature
+    overhang_height: float = 0.0  # [m] > 0: points this far above their local ground are dropped
+    overhang_radius: float = 0.45  # [m] half-width of that local ground's window
     footprint_length: float = 1.2  # [m]
     footprint_width: float = 1.0  # [m]
     augment: AugmentParams | None = None  # None: no augmentation (validation, hypersphere passes, evaluation)
@@ -73,7 +75,8 @@ def sample_params(cfg, grid: Grid, train: bool, labels: bool = True, seed: int |
     return SampleParams(
         grid=grid, z_min=cfg.grid.z_min, z_max=cfg.grid.z_max, max_points=cfg.pillars.max_points,
         pillar_seed=cfg.pillars.seed, ground_radius=cfg.model.ground_radius, permeability=cfg.model.permeability,
-        slope_radius=cfg.model.slope_radius,
+        slope_radius=cfg.model.slope_radius, overhang_height=cfg.pillars.overhang_height,
+        overhang_radius=cfg.pillars.overhang_radius,
         footprint_length=cfg.supervision.footprint_length, footprint_width=cfg.supervision.footprint_width,
         augment=aug, obstacles=obstacles, labels=labels,
         seed=cfg.train.seed if seed is None else int(seed),
@@ -206,7 +209,8 @@ class SampleDataset(Dataset):
             points, obstacle_cells = add_obstacles(points, g, p.grid, np.random.default_rng(obs_seed), p.obstacles)
             g = np.where(obstacle_cells, np.float32(SYNTHETIC_OBSTACLE), g)
         pillars = pillar_points(points, p.grid, p.z_min, p.z_max, p.max_points, pil_rng,
-                                p.ground_radius, p.permeability, p.slope_radius)  # compact: (K, 7..10) in a batch
+                                p.ground_radius, p.permeability, p.slope_radius,  # compact: (K, 7..10) in a batch
+                                p.overhang_height, p.overhang_radius)
         labels = None
         if p.labels:
             if "bev_labels" in arr:
