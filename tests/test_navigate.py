@@ -184,7 +184,7 @@ def test_cached_trials_are_drawn_once_then_read_and_a_damaged_cache_is_redrawn(w
 def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world60):
     from gsat.bev import Grid
     from gsat.compare import terrain_classes
-    from gsat.navigate import MapAudit, audit_table, proximity_table
+    from gsat.navigate import MapAudit, audit_table, proximity_table, stuck_line
     from gsat.sim.nav import BlindPredictor, TruthPredictor
 
     world, model = world60
@@ -240,12 +240,36 @@ def test_map_audit_scores_the_truth_perfectly_and_an_all_free_map_as_blind(world
     # table's, and each class holds the free cells whose nearest obstacle it is.
     ka, kc = a.proximity_by_class(), c.proximity_by_class()
     assert ka.keys() == kc.keys() and set(ka) <= set(a.class_names) and len(ka) >= 2
-    for b in pa:
-        assert sum(rows[b]["free"] for rows in ka.values()) == pa[b]["free"]
-        assert all(rows[b]["false_obstacle"] in (1.0, None) for rows in kc.values())
+    for band in pa:
+        assert sum(rows[band]["free"] for rows in ka.values()) == pa[band]["free"]
+        assert all(rows[band]["false_obstacle"] in (1.0, None) for rows in kc.values())
     nearest = a.obstacle_class[model.obstructed]  # an obstructed cell is its own nearest obstacle
     assert (nearest == classes[model.obstructed]).all()
     assert "| 0-0.3m |" in proximity_table(ka, {}) and list(ka)[0] in proximity_table(ka, {})
+
+    # A stuck recovery's corridor: an all-obstacle costmap calls every free corridor cell a false obstacle, the
+    # truth's none; the cells lie within 1 m of the line to the goal, 0.3-4 m along it.
+    class Window:  # what `corridor_at_stuck` reads of a RollingCostmap: its grid and fused traversability
+        def __init__(self, value):
+            local = Grid.centered(8.0, 8.0, 0.15)
+            self.grid = Grid(local.x_min + pose[0, 3], local.y_min + pose[1, 3], 0.15, local.nx, local.ny)
+            self.value = value
+
+        def traversability(self):
+            return self.grid, np.full(self.grid.shape, self.value, np.float32)
+
+    x, y = pose[0, 3], pose[1, 3]
+    goal = np.array([x + 10.0, y])
+    c.corridor_at_stuck(Window(0.0), x, y, goal)
+    a.corridor_at_stuck(Window(1.0), x, y, goal)
+    a.corridor_at_stuck(Window(np.nan), x, y, goal)
+    sc, sa = c.stuck_table(), a.stuck_table()
+    assert sc["recoveries"] == 1 and sa["recoveries"] == 2 and sa["false_obstacles"] == 0
+    assert sc["corridor_cells"] == pytest.approx(3.7 * 2.0 / 0.15**2, rel=0.1)  # the 3.7 m x 2 m corridor
+    assert sc["false_obstacles"] == sc["corridor_cells"] - sc["blocked_cells"] > 0
+    assert sum(sc["by_class"].values()) == sum(sc["by_nearest_obstacle"].values()) == sc["false_obstacles"]
+    assert set(sc["by_nearest_obstacle"]) <= {*c.class_names, "none within 1.8m"}
+    assert "1 stuck recoveries" in stuck_line("all blocked", sc) and "no stuck" in stuck_line("x", b.stuck_table())
 
     # The anomaly layer's medians per class: the truth's is 1 - traversability (free 0, blocked 1).
     for rows in ta.values():
@@ -329,6 +353,8 @@ def test_short_dem_trav_mission_runs_and_is_deterministic():
     by_class = a["dem-trav_false_obstacles_by_obstacle_class"]
     assert sum(rows[k]["free"] for rows in by_class.values() for k in rows) == sum(r["free"] for r in near.values())
     assert "| 0-0.3m |" in a["proximity_class_tables"]["dem-trav"]
+    stuck = a["dem-trav_stuck_corridors"]
+    assert stuck["recoveries"] >= 0 and stuck["false_obstacles"] == sum(stuck["by_class"].values())
     assert a["per_trial"][0]["steps"] == 60 or a["dem-trav_success"] == 1
     for key in ("steps", "path_length_m", "collisions", "reason"):
         assert a["per_trial"][0][key] == b["per_trial"][0][key]

@@ -357,7 +357,7 @@ def cmd_bench(args) -> int:
 def cmd_navigate(args) -> int:
     """Closed-loop DWA navigation benchmark in the simulator (paper Table III); --prepare trains the models first."""
     from gsat.nav_stats import comparison_line
-    from gsat.navigate import LABELS, TrialParams, navigate, prepare_nav_models, split_nav_overrides
+    from gsat.navigate import LABELS, TrialParams, navigate, prepare_nav_models, split_nav_overrides, stuck_line
 
     if args.prepare:
         if not args.models:
@@ -407,6 +407,11 @@ def cmd_navigate(args) -> int:
               "steps, objects; single scans, cells counted):\n" + result["proximity_table"])
     for name, text in (result.get("proximity_class_tables") or {}).items():
         print(f"\nThe same for {LABELS.get(name, name)}, by the terrain class of that nearest obstructed cell:\n{text}")
+    stuck = [n for n in result.get("methods", []) if f"{n}_stuck_corridors" in result]
+    if stuck:
+        print("\nAt the stuck recoveries (the fused costmap against the truth):")
+    for name in stuck:
+        print(stuck_line(LABELS.get(name, name), result[f"{name}_stuck_corridors"]))
     return 0
 
 

@@ -494,6 +494,9 @@ AUDIT_BANDS = (2.5, 4.0)  # [m] range bands of the map audit: the blind zone nea
 ANOMALY_BIN, ANOMALY_BINS = 0.05, 200  # the audit's histogram of the anomaly layer: 0-10 (GSAT: d / r), the last open
 # [m] the audit's bins of a free cell's distance to the nearest obstructed cell (the map's halo around obstacles)
 PROXIMITY_EDGES = (0.3, 0.6, 0.9, 1.2, 1.8)
+# the corridor scored at a stuck recovery: up to this far towards the waypoint [m], this far either side [m];
+# a false obstacle in it counts as near the class of its nearest obstructed cell within STUCK_NEAR [m]
+STUCK_AHEAD, STUCK_HALF_WIDTH, STUCK_NEAR = 4.0, 1.0, 1.8
 
 
 class MapAudit:
@@ -508,8 +511,12 @@ class MapAudit:
     (`proximity_table`) the share of free cells called obstacles by their distance to the nearest obstructed cell:
     how far a map's obstacles spread onto the drivable ground around them, which closes the gaps between them;
     and the same split by the terrain class of that nearest obstructed cell (`proximity_by_class`: tree
-    trunks, rock, high bushes, other objects, ...), which tells whose surroundings the map blocks.
+    trunks, rock, high bushes, other objects, ...), which tells whose surroundings the map blocks. And at every
+    stuck recovery of the navigator (`corridor_at_stuck`, hooked in as `Navigator.on_stuck`), the fused
+    costmap's false obstacles in the corridor towards the waypoint (`stuck_table`): what the stuck robot faces.
     """
+
+    ARRAYS = ("counts", "anomaly_hist", "proximity", "stuck", "stuck_cells")  # what a mission adds, summed
 
     def __init__(self, method, model: PlatformModel, grid: Grid, classes: np.ndarray, threshold: float = 0.5,
                  bands: tuple[float, ...] = AUDIT_BANDS):
@@ -538,6 +545,10 @@ class MapAudit:
         dist, (jx, jy) = ndimage.distance_transform_edt(~model.obstructed, return_indices=True)
         self.obstacle_distance = (dist * res).astype(np.float32)  # (nx, ny) [m]
         self.obstacle_class = self.classes[jx, jy]  # (nx, ny) terrain class of the nearest obstructed cell
+        # at the stuck recoveries: the corridor's false obstacles (own class, nearest obstacle's class within
+        # STUCK_NEAR or the last column: none that near), and [recoveries, corridor cells, truly blocked ones]
+        self.stuck = np.zeros((len(self.class_names), len(self.class_names) + 1), np.int64)
+        self.stuck_cells = np.zeros(3, np.int64)
 
     def reset(self) -> None:
         """A new mission: the wrapped method forgets what it fused (`gsat.sim.nav.reset_method`)."""
@@ -567,6 +578,39 @@ class MapAudit:
         flat = (key[fin] * 2 + blocked[fin]) * ANOMALY_BINS + bins
         self.anomaly_hist += np.bincount(flat, minlength=self.anomaly_hist.size).reshape(self.anomaly_hist.shape)
         return lm
+
+    def corridor_at_stuck(self, costmap, x: float, y: float, goal: np.ndarray) -> None:
+        """Score a stuck recovery at (x, y) [m]: the rolling costmap's (`RollingCostmap.traversability`) cells
+        within STUCK_HALF_WIDTH of the line to goal (2,) [m], 0.3-STUCK_AHEAD m along it, against the truth."""
+        grid, trav = costmap.traversability()  # (n, n) window, NaN unknown
+        cx, cy = grid.cell_centers()
+        gx, gy = np.meshgrid(cx, cy, indexing="ij")
+        d = np.asarray(goal, np.float64)[:2] - (x, y)
+        length = float(np.hypot(*d))
+        u = d / max(length, 1e-9)
+        rx, ry = gx - x, gy - y
+        along, across = rx * u[0] + ry * u[1], np.abs(rx * u[1] - ry * u[0])
+        corridor = (along > 0.3) & (along < min(STUCK_AHEAD, length)) & (across < STUCK_HALF_WIDTH)
+        g = self.model.f.grid
+        ix, iy, inside = g.cell_index(np.stack([gx[corridor], gy[corridor]], axis=1))
+        ix, iy, t = ix[inside], iy[inside], trav[corridor][inside]
+        blocked = self.model.blocked[ix, iy]
+        false = np.isfinite(t) & (t < self.threshold) & ~blocked
+        n_cls = len(self.class_names)
+        near = np.where(self.obstacle_distance[ix, iy] <= STUCK_NEAR, self.obstacle_class[ix, iy], n_cls)
+        key = self.classes[ix, iy][false].astype(np.int64) * (n_cls + 1) + near[false]
+        self.stuck += np.bincount(key, minlength=self.stuck.size).reshape(self.stuck.shape)
+        self.stuck_cells += (1, len(t), int(blocked.sum()))
+
+    def stuck_table(self) -> dict:
+        """The stuck recoveries' corridors: how many, their cells, the truly blocked ones, and the false obstacles in
+        all, by their own terrain class and by the class of their nearest obstructed cell within STUCK_NEAR."""
+        recoveries, cells, blocked = (int(v) for v in self.stuck_cells)
+        by_own = {name: int(v) for name, v in zip(self.class_names, self.stuck.sum(axis=1), strict=True) if v}
+        nearest = (*self.class_names, f"none within {STUCK_NEAR:g}m")
+        by_near = {name: int(v) for name, v in zip(nearest, self.stuck.sum(axis=0), strict=True) if v}
+        return {"recoveries": recoveries, "corridor_cells": cells, "blocked_cells": blocked,
+                "false_obstacles": int(self.stuck.sum()), "by_class": by_own, "by_nearest_obstacle": by_near}
 
     def anomaly_median(self, class_index: int, band_index: int, blocked: bool) -> float | None:
         """Median anomaly (GSAT: d / r) of a class's free or blocked cells in a band, to ANOMALY_BIN; None: no cells."""
@@ -627,6 +671,21 @@ def proximity_table(tables: dict[str, dict], labels: dict[str, str] | None = Non
         rows.append(f"| {b} | " + " | ".join("-" if c["false_obstacle"] is None else
                                              f"{c['false_obstacle']:.2f} ({c['free']})" for c in cells) + " |")
     return "\n".join(rows)
+
+
+def stuck_line(label: str, table: dict) -> str:
+    """One printed line of a method's `MapAudit.stuck_table`."""
+    if not table["recoveries"]:
+        return f"{label}: no stuck recovery"
+
+    def shares(counts: dict) -> str:
+        total = max(sum(counts.values()), 1)
+        return ", ".join(f"{k} {v / total:.2f}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1]))
+
+    return (f"{label}: {table['recoveries']} stuck recoveries; their corridors ({STUCK_AHEAD:g} m towards the "
+            f"waypoint, {2 * STUCK_HALF_WIDTH:g} m wide) held {table['false_obstacles']} false obstacle cells and "
+            f"{table['blocked_cells']} blocked ones of {table['corridor_cells']}; the false ones by class: "
+            f"{shares(table['by_class'])}; by the nearest obstacle: {shares(table['by_nearest_obstacle'])}")
 
 
 CORRECTIONS = ("false", "missed")  # what `MapCorrection` takes from the truth
@@ -822,11 +881,10 @@ def build_methods(spec: RunSpec) -> dict:
 
 @dataclass
 class MissionOutcome:
-    """One mission's result and what its maps added to the audit (counts, anomaly histogram, proximity) and
-    corrections."""
+    """One mission's result and what its maps added to the audit (`MapAudit.ARRAYS`) and corrections."""
 
     result: TrialResult
-    audit: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    audit: tuple[np.ndarray, ...] | None
     corrected: int
 
 
@@ -869,7 +927,10 @@ class NavSetup:
             if spec.audit:  # the Navigator maps through the audit
                 method = self.audits[name] = MapAudit(method, model, grid, classes, spec.params.obstacle_threshold)
             if missions:
-                self.navigators[name] = Navigator(self.world, model, method, spec.params, self.caster, self.sensor)
+                self.navigators[name] = nav = Navigator(self.world, model, method, spec.params, self.caster,
+                                                        self.sensor)
+                if spec.audit:
+                    nav.on_stuck = self.audits[name].corridor_at_stuck
 
     def mission(self, name: str, trial: Trial) -> MissionOutcome:
         """Run one mission of method `name`; what it added to the audit and corrections is handed over and reset."""
@@ -877,9 +938,9 @@ class NavSetup:
         audit = None
         if name in self.audits:
             a = self.audits[name]
-            audit = (a.counts.copy(), a.anomaly_hist.copy(), a.proximity.copy())
-            for v in (a.counts, a.anomaly_hist, a.proximity):
-                v[...] = 0
+            audit = tuple(getattr(a, k).copy() for k in MapAudit.ARRAYS)
+            for k in MapAudit.ARRAYS:
+                getattr(a, k)[...] = 0
         corrected = 0
         if name in self.corrections:
             corrected, self.corrections[name].corrected = self.corrections[name].corrected, 0
@@ -895,10 +956,11 @@ class NavSetup:
             return self._draw.trial(i)
 
     def summed_audit(self, name: str, sums: list[np.ndarray] | None) -> MapAudit:
-        """Method `name`'s `MapAudit` holding the summed (counts, anomaly histogram, proximity) of its missions."""
+        """Method `name`'s `MapAudit` holding the summed `MapAudit.ARRAYS` of its missions."""
         a = self.audits[name]
         if sums is not None:
-            a.counts[...], a.anomaly_hist[...], a.proximity[...] = sums
+            for k, v in zip(MapAudit.ARRAYS, sums, strict=True):
+                getattr(a, k)[...] = v
         return a
 
 
@@ -1092,6 +1154,7 @@ def navigate(
         out["audit_table"] = audit_table(tables)
         out["proximity_table"] = proximity_table(near)
         out["proximity_class_tables"] = {name: proximity_table(t, {}) for name, t in by_class.items()}
+        out.update({f"{name}_stuck_corridors": a.stuck_table() for name, a in audits.items()})
     out["sim_steps"] = int(steps)
     out["wall_s"] = round(time.perf_counter() - t_start, 2)
     out["trial_specs"] = [{"trial": t.index, "start": [round(float(v), 3) for v in t.start],

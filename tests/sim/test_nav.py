@@ -236,7 +236,14 @@ def test_stuck_robot_gives_up():
     world, model = flat_world()
     model.static_eta[:] = 0.0  # no traction anywhere: commands do not move the robot
     p = NavParams(stuck_time=2.0, max_stuck_recoveries=1)
-    res = Navigator(world, model, Blind(), p).run(straight_trial())
+    nav = Navigator(world, model, Blind(), p)
+    seen = []
+    nav.on_stuck = lambda costmap, x, y, goal: seen.append((costmap.traversability()[1].shape, x, y, tuple(goal)))
+    trial = straight_trial()
+    res = nav.run(trial)
     assert not res.success and res.reason == "stuck"
     assert res.recoveries == 1 and res.waypoints_reached == 0
     assert res.path_length < 3.0  # velocity noise only
+    # the hook saw the one stuck recovery, with the rolling costmap, the pose and the waypoint of the leg
+    assert len(seen) == 1 and seen[0][3] == tuple(trial.waypoints[0])
+    assert np.hypot(seen[0][1] - trial.start[0], seen[0][2] - trial.start[1]) < 3.0

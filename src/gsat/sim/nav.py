@@ -466,6 +466,8 @@ class Navigator:
         self.lidar_cfg = dataclasses.replace(lc, range_max=min(lc.range_max, self.p.range_max))
         self.mount = mount(model.cfg)
         self.local_grid = Grid.centered(self.p.map_length, self.p.map_length, self.p.map_resolution)
+        # called at every stuck recovery with (rolling costmap, x, y [m], current waypoint (2,) [m]); None: nothing
+        self.on_stuck = None
 
     def sensor_pose(self, x: float, y: float, yaw: float, t: float) -> np.ndarray:
         """World <- sensor (4, 4) of the base at (x, y, yaw) standing on the terrain at time t [s]."""
@@ -591,6 +593,8 @@ class Navigator:
                         reason = "stuck"
                         break
                     recoveries += 1
+                    if self.on_stuck is not None:
+                        self.on_stuck(costmap, x, y, trial.waypoints[leg])
                     turn = self._freer_side(costmap, x, y, yaw)
                     recovery = _Recovery([("rotate", 0.0, turn * p.rotate_speed, np.radians(p.rotate_angle_deg))],
                                          xy, yaw, t)
