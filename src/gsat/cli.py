@@ -656,7 +656,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "nav.slope_contact=cell); any other SECTION.KEY=VALUE changes the simulated world")
     p.add_argument("--audit", action="store_true",
                    help="also score every local map against the truth, per terrain class and range: the share of "
-                        "free cells called obstacles and of blocked cells called free")
+                        "free cells called obstacles and of blocked cells called free; the free cells called "
+                        "obstacles by the distance to (and class of) the nearest obstacle; and at every stuck "
+                        "recovery the fused costmap's false obstacles in the corridor towards the waypoint")
     p.add_argument("--correct", choices=["false", "missed"],
                    help="oracle ablation: take this error of each map from the truth (false: free cells called "
                         "obstacles become free; missed: blocked cells called free become obstacles), so the "
