@@ -461,13 +461,10 @@ def below_overhang(cells: np.ndarray, z: np.ndarray, grid: Grid, height: float, 
     max_obstacle_height, above the ground rather than the sensor here, so that uphill ground is kept). A cell
     whose every point floats that high above its neighbours' ground loses its pillar (unknown).
     """
-    from scipy.ndimage import minimum_filter  # local: keeps `import gsat.bev` light
-
-    half = max(1, int(round(radius / grid.resolution)))  # [cells]
-    low = np.full(grid.nx * grid.ny, np.inf, dtype=np.float32)
+    every = np.arange(grid.nx * grid.ny)
+    low = np.full(len(every), np.inf, dtype=np.float32)  # (nx*ny,) lowest z of each cell, inf where empty
     np.minimum.at(low, cells.astype(np.intp), z)
-    ground = minimum_filter(low.reshape(grid.nx, grid.ny), size=2 * half + 1, mode="constant", cval=np.inf)
-    return z <= ground.reshape(-1)[cells] + np.float32(height)
+    return z <= local_ground(every, low, grid, radius)[cells] + np.float32(height)
 
 
 def local_ground(cells: np.ndarray, z_low: np.ndarray, grid: Grid, radius: float) -> np.ndarray:
