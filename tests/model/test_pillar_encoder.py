@@ -181,3 +181,25 @@ def test_segment_max_values_and_gradients(ties):
         c = rows.clone().requires_grad_()
         (torch.segment_reduce(c, "max", lengths=lengths, unsafe=True) * upstream).sum().backward()
         torch.testing.assert_close(a.grad, c.grad, rtol=0, atol=1e-12)
+
+
+def test_row_product_values_and_gradients_equal_the_matmul():
+    """RowProduct = x W^T with autograd's gradients to x and W (its weight gradient is taken as (x^T g)^T)."""
+    from gsat.model.pillar_encoder import RowProduct, row_product
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(500, 7, generator=g, dtype=torch.float64)
+    w = torch.randn(16, 7, generator=g, dtype=torch.float64)
+    upstream = torch.randn(500, 16, generator=g, dtype=torch.float64)
+    xa, wa = x.clone().requires_grad_(), w.clone().requires_grad_()
+    xb, wb = x.clone().requires_grad_(), w.clone().requires_grad_()
+    ours = RowProduct.apply(xa, wa)
+    ref = xb @ wb.T
+    torch.testing.assert_close(ours, ref, rtol=0, atol=1e-12)
+    (ours * upstream).sum().backward()
+    (ref * upstream).sum().backward()
+    torch.testing.assert_close(xa.grad, xb.grad, rtol=0, atol=1e-12)
+    torch.testing.assert_close(wa.grad, wb.grad, rtol=0, atol=1e-10)
+    wc = w.clone().requires_grad_()  # data rows without a gradient (the pillar encoder's points)
+    (row_product(x, wc) * upstream).sum().backward()
+    torch.testing.assert_close(wc.grad, wb.grad, rtol=0, atol=1e-10)

@@ -50,6 +50,34 @@ def linear_bn_affine(x: torch.Tensor, weight: torch.Tensor, bn: nn.BatchNorm1d) 
     return scale, bn.bias.float() - mean * scale
 
 
+class RowProduct(torch.autograd.Function):
+    """x W^T for many narrow rows x (K, F) and a small W (C, F), with the weight gradient taken as (x^T g)^T.
+
+    Autograd's weight gradient of a matmul is g^T x, a (C, K) x (K, F) product; with F = 7 point features
+    MKL runs it at a third of the speed of x^T g (K = 540k points: 22 ms against 8 ms on two cores, ~8 % of a
+    CPU training step). Same values up to float summation order.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x, w)
+        return x @ w.T  # (K, C)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, w = ctx.saved_tensors
+        gx = grad @ w if ctx.needs_input_grad[0] else None  # (K, F)
+        gw = (x.T @ grad).T if ctx.needs_input_grad[1] else None  # (C, F)
+        return gx, gw
+
+
+def row_product(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """x W^T (K, C) of rows x (K, F) and W (C, F); on CPU by `RowProduct` (its cheaper weight gradient)."""
+    if x.device.type != "cpu" or torch.is_autocast_enabled(x.device.type):
+        return x @ w.T
+    return RowProduct.apply(x, w)
+
+
 class SegmentMax(torch.autograd.Function):
     """Max over contiguous row segments (K, C) -> (P, C), lengths (P,) >= 1, with a cheaper backward than torch's.
 
@@ -153,7 +181,7 @@ class PillarEncoder(nn.Module):
         scale, shift = linear_bn_affine(real, w, bn)  # (C,) each
         # Segments = pillars (counts >= 1 each): ~3x faster fwd+bwd on CPU than scatter_reduce amax.
         sign = torch.where(scale >= 0, 1.0, -1.0).detach()  # (C,): max of W x, or of -W x where scale < 0
-        t = real.float() @ (w * sign[:, None]).T  # (K, C) sign * W x; float32 for the reduction under autocast
+        t = row_product(real.float(), w * sign[:, None])  # (K, C) sign * W x; float32 for the reduction under autocast
         best = SegmentMax.apply(t, counts)  # (P, C)
         out = torch.relu(best * (scale * sign) + shift)  # (P, C); scale * sign = |scale|
         if not with_eval:
