@@ -72,8 +72,8 @@ class RowProduct(torch.autograd.Function):
 
 
 def row_product(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """x W^T (K, C) of rows x (K, F) and W (C, F); on CPU by `RowProduct` (its cheaper weight gradient)."""
-    if x.device.type != "cpu" or torch.is_autocast_enabled(x.device.type):
+    """x W^T (K, C) of rows x (K, F) and W (C, F); on CPU under autograd by `RowProduct` (cheaper weight gradient)."""
+    if not torch.is_grad_enabled() or x.device.type != "cpu" or torch.is_autocast_enabled(x.device.type):
         return x @ w.T
     return RowProduct.apply(x, w)
 
