@@ -21,7 +21,9 @@ def test_demo_end_to_end_reduced(rellis_scan, tmp_path):
     assert set(result["files"]) >= {"report_html", "report_md", "scan_bev", "metrics"}
 
 
-def test_demo_runs_without_the_fixtures(tmp_path, monkeypatch):
+def test_demo_runs_without_the_fixtures(tmp_path, monkeypatch, caplog):
+    import logging
+
     import pytest
 
     from gsat.data.frame import DataError
@@ -29,7 +31,9 @@ def test_demo_runs_without_the_fixtures(tmp_path, monkeypatch):
     monkeypatch.setattr("gsat.demo.fixture", lambda name: None)  # a fresh machine without ../shared
     cfg = apply_overrides(Config(), ["train.batch_size=4", "train.workers=0"])
     out = tmp_path / "demo"
-    result = run_demo(out, config=cfg, params=DemoParams(frames=30, epochs=1, lesta=False))
+    with caplog.at_level(logging.WARNING):
+        result = run_demo(out, config=cfg, params=DemoParams(frames=30, epochs=1, lesta=False))
+    assert "--resume" not in caplog.text  # a fresh demo trains afresh without a resume warning
     md = (out / "report.md").read_text()
     assert "Not included" in md and "Metrics" in md and "scan_bev" not in result["files"]
     with pytest.raises(DataError, match="fixture"):

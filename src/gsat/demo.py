@@ -102,13 +102,14 @@ def platform_stage(out: Path, platform: str, cfg: Config, p: DemoParams) -> dict
     from gsat.data.dataset import ensure_cache
     from gsat.evaluate import evaluate
     from gsat.predict import DemTravPredictor, GSATPredictor, LestaPredictor
-    from gsat.train import train
+    from gsat.train import LAST, train
 
     t0 = time.perf_counter()
     sim = simulate_stage(out, platform, p)
     data, train_seqs, eval_seqs = sim["data"], sim["train"], sim["eval"]
     run = out / "runs" / platform
-    summary = train(data, train_seqs, eval_seqs, run, cfg, device="auto", seed=0, resume=True, epochs=p.epochs,
+    resume = (run / LAST).is_file()  # a demo killed in training goes on from its last epoch; a fresh one starts
+    summary = train(data, train_seqs, eval_seqs, run, cfg, device="auto", seed=0, resume=resume, epochs=p.epochs,
                     progress=False)
     cache = ensure_cache(data, train_seqs + eval_seqs, run / "cache", cfg, progress=False)
     results: dict = {}
